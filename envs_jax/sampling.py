@@ -1,0 +1,395 @@
+"""Exact Poisson, binomial and equal-probability multinomial samplers that stay fast under vmap.
+
+Why not ``jax.random.poisson`` / ``binomial``: both are exact rejection samplers, but under
+``vmap`` their ``while_loop`` runs every lane until the unluckiest of thousands is accepted, and
+their float32 ``lgamma`` differences lose several digits at counts of 1e5 (the fisheries' scale).
+Measured on the 2-core machine: 3.7M Poisson draws/s, i.e. under 0.4M fisheries steps/s.
+
+What this module does instead, keeping the distribution exact:
+
+* **Algorithms.** Poisson: PTRS (Hormann 1993, transformed rejection with squeeze) for means
+  >= 10, inversion below. Binomial: BTRS (Hormann 1993) for ``n * min(p, 1 - p) >= 10``,
+  inversion below. The acceptance tests compare against log-probabilities written in Loader's
+  saddle-point form (``stirlerr`` and ``bd0``), which are accurate in float32 at any count.
+* **Vectorisation.** Every lane first tries the cheap squeeze of attempt 0 (about 86% accept
+  there). The rest are compacted into a small buffer where the full test and further attempts
+  run, so that the expensive path costs a fraction of the batch. A ``jax.custom_batching``
+  rule hands the whole vmapped batch to this routine, so it works per environment in user code.
+* **Randomness.** The uniforms of attempt ``j`` of lane ``r`` are a counter-based hash of
+  (two words drawn from the caller's JAX key, r, j): the same key gives the same sample whether
+  called alone, vmapped or inside a larger batch. The hash is Wellons' ``triple32`` applied
+  twice (64-bit seed per lane); it is several times cheaper than threefry, which would
+  otherwise be the bottleneck. Uniforms have 24 bits, as float32 ``jax.random.uniform``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+_U32 = jnp.uint32
+_GOLDEN = np.uint32(0x9E3779B9)
+_INVERSION_TERMS = 48  # mean < 10: P(X >= 48) < 1e-17, far below float32 resolution
+_SMALL_MEAN = 10.0
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+# --------------------------------------------------------------------------------------------
+# Counter-based uniforms
+
+
+def _triple32(x: jax.Array) -> jax.Array:
+    x = x ^ (x >> 17)
+    x = x * _U32(0xED5AD4BB)
+    x = x ^ (x >> 11)
+    x = x * _U32(0xAC4C1B51)
+    x = x ^ (x >> 15)
+    x = x * _U32(0x31848BAB)
+    return x ^ (x >> 14)
+
+
+def _lane_seeds(words: jax.Array, lane: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Two 32-bit seeds per lane from the caller's two key words and the lane's index."""
+    lane = lane.astype(_U32)
+    return _triple32(words[..., 0] ^ _triple32(lane)), _triple32(words[..., 1] + lane * _GOLDEN)
+
+
+def _uniform(seed0: jax.Array, seed1: jax.Array, counter) -> jax.Array:
+    """Uniform on the open interval (0, 1), 24 bits, from a lane seed and a counter."""
+    c = jnp.asarray(counter).astype(_U32)
+    bits = _triple32(seed0 ^ _triple32(seed1 + c * _U32(0x85EBCA6B)))
+    return ((bits >> 8).astype(jnp.float32) + 0.5) * jnp.float32(2.0**-24)
+
+
+# --------------------------------------------------------------------------------------------
+# Log-probabilities in Loader's form (accurate at large counts in float32)
+
+
+def _stirlerr_table() -> np.ndarray:
+    out = np.zeros(16)
+    for i in range(1, 16):
+        out[i] = math.lgamma(i + 1.0) - (i + 0.5) * math.log(i) + i - _HALF_LOG_2PI
+    out[0] = 0.0  # never used: k = 0 is handled separately by the callers
+    return out.astype(np.float32)
+
+
+_STIRLERR = _stirlerr_table()
+
+
+def stirlerr(k: jax.Array) -> jax.Array:
+    """``log(k!) - [(k + 1/2) log k - k + log(2 pi)/2]`` for integer-valued k >= 1."""
+    k = jnp.asarray(k, jnp.float32)
+    table = jnp.asarray(_STIRLERR)[jnp.clip(k, 0, 15).astype(jnp.int32)]
+    k2 = jnp.maximum(k, 1.0) ** 2
+    series = (1 / 12 - (1 / 360 - (1 / 1260 - (1 / 1680) / k2) / k2) / k2) / jnp.maximum(k, 1.0)
+    return jnp.where(k <= 15, table, series)
+
+
+def bd0(x: jax.Array, mean: jax.Array) -> jax.Array:
+    """The deviance term ``x log(x / mean) + mean - x``, without cancellation when x ~ mean."""
+    x = jnp.asarray(x, jnp.float32)
+    mean = jnp.asarray(mean, jnp.float32)
+    diff = x - mean
+    near = jnp.abs(diff) < 0.1 * (x + mean)
+    v = diff / jnp.where(near, x + mean, 1.0)
+    v2 = v * v
+    # diff * v + 2 x sum_{j>=1} v^(2j+1) / (2j+1), six terms give |v| < 0.1 to 1e-14
+    series = 1 / 13
+    for j in range(5, 0, -1):
+        series = 1.0 / (2 * j + 1) + v2 * series
+    near_value = diff * v + 2.0 * x * v * v2 * series
+    safe_x = jnp.maximum(x, 1e-30)
+    far_value = x * jnp.log(safe_x / mean) + mean - x
+    return jnp.where(near, near_value, far_value)
+
+
+def poisson_log_pmf(k: jax.Array, lam: jax.Array) -> jax.Array:
+    """``log P(K = k)`` for K ~ Poisson(lam), k integer-valued >= 0, lam > 0."""
+    k = jnp.asarray(k, jnp.float32)
+    kk = jnp.maximum(k, 1.0)
+    general = -stirlerr(kk) - bd0(kk, lam) - _HALF_LOG_2PI - 0.5 * jnp.log(kk)
+    return jnp.where(k == 0, -lam, general)
+
+
+def binomial_log_pmf(k: jax.Array, n: jax.Array, p: jax.Array) -> jax.Array:
+    """``log P(K = k)`` for K ~ Binomial(n, p), 0 <= k <= n, 0 < p < 1 (Loader 2000)."""
+    k = jnp.asarray(k, jnp.float32)
+    n = jnp.asarray(n, jnp.float32)
+    q = 1.0 - p
+    kk = jnp.clip(k, 1.0, jnp.maximum(n - 1.0, 1.0))
+    nk = jnp.maximum(n - kk, 1.0)
+    general = (
+        stirlerr(jnp.maximum(n, 1.0))
+        - stirlerr(kk)
+        - stirlerr(nk)
+        - bd0(kk, n * p)
+        - bd0(nk, n * q)
+        + 0.5 * jnp.log(n / (2.0 * math.pi * kk * nk))
+    )
+    return jnp.where(k == 0, n * jnp.log1p(-p), jnp.where(k == n, n * jnp.log(p), general))
+
+
+# --------------------------------------------------------------------------------------------
+# The rejection driver: squeeze for all lanes, full attempts for a compacted remainder
+
+
+def _rejection_driver(
+    consts: dict[str, jax.Array],
+    seed0: jax.Array,
+    seed1: jax.Array,
+    attempt: Callable[[dict, jax.Array, jax.Array], tuple[jax.Array, jax.Array, jax.Array]],
+    invert: Callable[[dict, jax.Array], jax.Array],
+) -> jax.Array:
+    """Run a transformed-rejection sampler over flat lanes.
+
+    ``attempt(consts, u, v) -> (k, squeeze_ok, full_ok)``: one proposal and its two tests.
+    ``invert(consts, u) -> k``: the inversion sampler for lanes with ``consts["small"]``.
+    All arrays are flat ``(lanes,)``. Returns the sample per lane (float32, integer-valued).
+    """
+    lanes = seed0.shape[0]
+    small = consts["small"]
+    u0 = _uniform(seed0, seed1, 0)
+    v0 = _uniform(seed0, seed1, 1)
+    k0, squeeze_ok, _ = attempt(consts, u0, v0)
+    done = squeeze_ok & ~small
+    value = jnp.where(done, k0, 0.0)
+    if lanes == 0:
+        return value
+    buffer = min(lanes, int(math.ceil(0.2 * lanes)) + 32)
+
+    def round_cond(carry):
+        return ~jnp.all(carry[1])
+
+    def round_body(carry):
+        value, done = carry
+        remaining = jnp.sum(~done)
+        (idx,) = jnp.nonzero(~done, size=buffer, fill_value=0)
+        valid = jnp.arange(buffer) < remaining
+        sub = jax.tree.map(lambda c: c[idx], consts)
+        s0, s1 = seed0[idx], seed1[idx]
+        # Inversion lanes are settled in one shot with the attempt-0 uniform.
+        inverted = invert(sub, _uniform(s0, s1, 0))
+
+        def attempt_cond(c):
+            return ~jnp.all(c[2])
+
+        def attempt_body(c):
+            j, k, accepted = c
+            u = _uniform(s0, s1, 2 * j)
+            v = _uniform(s0, s1, 2 * j + 1)
+            k_new, _, ok = attempt(sub, u, v)
+            take = ok & ~accepted
+            return j + 1, jnp.where(take, k_new, k), accepted | ok
+
+        start = sub["small"] | ~valid  # nothing to do for these
+        _, k_rej, _ = jax.lax.while_loop(
+            attempt_cond,
+            attempt_body,
+            (jnp.uint32(0), jnp.zeros(buffer, jnp.float32), start),
+        )
+        k_sub = jnp.where(sub["small"], inverted, k_rej)
+        # Padding entries point at lane 0; route their writes to a dropped index.
+        target = jnp.where(valid, idx, lanes)
+        value = value.at[target].set(k_sub, mode="drop")
+        done = done.at[target].set(True, mode="drop")
+        return value, done
+
+    value, _ = jax.lax.while_loop(round_cond, round_body, (value, done))
+    return value
+
+
+def _inversion(p0: jax.Array, ratio: Callable[[jax.Array], jax.Array], u: jax.Array) -> jax.Array:
+    """Smallest k with CDF(k) >= u, scanning ``_INVERSION_TERMS`` terms.
+
+    ``p0`` = P(K = 0); ``ratio(k)`` = P(K = k + 1) / P(K = k).
+    """
+
+    def body(k, carry):
+        pmf, cdf, count = carry
+        count = count + (cdf < u).astype(jnp.float32)
+        pmf = pmf * ratio(jnp.float32(k))
+        return pmf, cdf + pmf, count
+
+    _, _, count = jax.lax.fori_loop(0, _INVERSION_TERMS, body, (p0, p0, jnp.zeros_like(u)))
+    return count
+
+
+# --------------------------------------------------------------------------------------------
+# Poisson
+
+
+def _poisson_flat(seed0, seed1, lam):
+    lam = lam.astype(jnp.float32)
+    slam = jnp.sqrt(lam)
+    b = 0.931 + 2.53 * slam
+    a = -0.059 + 0.02483 * b
+    consts = {
+        "lam": lam,
+        "a": a,
+        "b": b,
+        "vr": 0.9277 - 3.6224 / (b - 2.0),
+        "log_inv_alpha": jnp.log(1.1239 + 1.1328 / (b - 3.4)),
+        "small": lam < _SMALL_MEAN,
+    }
+
+    def attempt(c, u01, v):
+        u = u01 - 0.5
+        us = 0.5 - jnp.abs(u)
+        k = jnp.floor((2.0 * c["a"] / us + c["b"]) * u + c["lam"] + 0.43)
+        squeeze = (us >= 0.07) & (v <= c["vr"]) & (k >= 0)
+        reject = (k < 0) | ((us < 0.013) & (v > us))
+        lhs = jnp.log(v) + c["log_inv_alpha"] - jnp.log(c["a"] / (us * us) + c["b"])
+        full = squeeze | (~reject & (lhs <= poisson_log_pmf(jnp.maximum(k, 0.0), c["lam"])))
+        return k, squeeze, full
+
+    def invert(c, u):
+        lam_c = jnp.minimum(c["lam"], _SMALL_MEAN)
+        return _inversion(jnp.exp(-lam_c), lambda k: lam_c / (k + 1.0), u)
+
+    return _rejection_driver(consts, seed0, seed1, attempt, invert)
+
+
+# --------------------------------------------------------------------------------------------
+# Binomial
+
+
+def _binomial_flat(seed0, seed1, n, p):
+    n = n.astype(jnp.float32)
+    p = p.astype(jnp.float32)
+    flip = p > 0.5
+    pp = jnp.where(flip, 1.0 - p, p)  # BTRS and the inversion both want p <= 1/2
+    pp_safe = jnp.clip(pp, 1e-12, 0.5)
+    q = 1.0 - pp_safe
+    spq = jnp.sqrt(n * pp_safe * q)
+    b = 1.15 + 2.53 * spq
+    m = jnp.floor((n + 1.0) * pp_safe)
+    consts = {
+        "n": n,
+        "p": pp_safe,
+        "a": -0.0873 + 0.0248 * b + 0.01 * pp_safe,
+        "b": b,
+        "c": n * pp_safe + 0.5,
+        "vr": 0.92 - 4.2 / b,
+        "log_alpha": jnp.log((2.83 + 5.1 / b) * spq),
+        "log_pmf_mode": binomial_log_pmf(m, n, pp_safe),
+        "small": (n * pp_safe < _SMALL_MEAN) | (pp <= 0.0),
+    }
+
+    def attempt(c, u01, v):
+        u = u01 - 0.5
+        us = 0.5 - jnp.abs(u)
+        k = jnp.floor((2.0 * c["a"] / us + c["b"]) * u + c["c"])
+        inside = (k >= 0) & (k <= c["n"])
+        squeeze = inside & (us >= 0.07) & (v <= c["vr"])
+        lhs = jnp.log(v) + c["log_alpha"] - jnp.log(c["a"] / (us * us) + c["b"])
+        k_safe = jnp.clip(k, 0.0, c["n"])
+        rhs = binomial_log_pmf(k_safe, c["n"], c["p"]) - c["log_pmf_mode"]
+        full = squeeze | (inside & (lhs <= rhs))
+        return k, squeeze, full
+
+    def invert(c, u):
+        n_c, p_c = c["n"], c["p"]
+        odds = p_c / (1.0 - p_c)
+        p0 = jnp.exp(n_c * jnp.log1p(-p_c))
+        k = _inversion(p0, lambda k: jnp.maximum(n_c - k, 0.0) / (k + 1.0) * odds, u)
+        return jnp.minimum(k, n_c)
+
+    k = _rejection_driver(consts, seed0, seed1, attempt, invert)
+    k = jnp.where(pp <= 0.0, 0.0, k)
+    return jnp.where(flip, n - k, k)
+
+
+# --------------------------------------------------------------------------------------------
+# Batching: one flat call for a whole vmapped batch
+
+
+def _flat_call(flat_fn, words, *arrays):
+    """Apply ``flat_fn(seed0, seed1, *flat_arrays)`` to a batch: words (B, 2), arrays (B, ...)."""
+    shape = arrays[0].shape
+    per_call = int(np.prod(shape[1:], dtype=np.int64))
+    lane = jnp.tile(jnp.arange(per_call, dtype=jnp.uint32), shape[0])
+    w = jnp.repeat(words, per_call, axis=0)
+    seed0, seed1 = _lane_seeds(w, lane)
+    out = flat_fn(seed0, seed1, *(x.reshape(-1) for x in arrays))
+    return out.reshape(shape)
+
+
+def _make_batched(flat_fn):
+    @jax.custom_batching.custom_vmap
+    def batched(words, *arrays):
+        return _flat_call(flat_fn, words, *arrays)
+
+    @batched.def_vmap
+    def rule(axis_size, in_batched, words, *arrays):
+        def full(x, is_batched):
+            return x if is_batched else jnp.broadcast_to(x, (axis_size, *x.shape))
+
+        words = full(words, in_batched[0])
+        arrays = [full(x, bat) for x, bat in zip(arrays, in_batched[1:], strict=True)]
+        outer = (axis_size, words.shape[1])
+        merged = batched(
+            words.reshape(-1, 2), *(x.reshape(axis_size * x.shape[1], *x.shape[2:]) for x in arrays)
+        )
+        return merged.reshape(*outer, *merged.shape[1:]), True
+
+    return batched
+
+
+_poisson_batched = _make_batched(_poisson_flat)
+_binomial_batched = _make_batched(_binomial_flat)
+
+
+def _key_words(key: jax.Array) -> jax.Array:
+    return jax.random.bits(key, (1, 2), jnp.uint32)
+
+
+def poisson(key: jax.Array, lam: jax.Array) -> jax.Array:
+    """Exact Poisson(lam) samples, int32, same shape as ``lam`` (lam >= 0)."""
+    lam = jnp.asarray(lam, jnp.float32)
+    shape = lam.shape
+    out = _poisson_batched(_key_words(key), lam.reshape(1, -1))
+    return out.reshape(shape).astype(jnp.int32)
+
+
+def binomial(key: jax.Array, n: jax.Array, p: jax.Array) -> jax.Array:
+    """Exact Binomial(n, p) samples, int32; n >= 0 integer-valued, 0 <= p <= 1."""
+    n, p = jnp.broadcast_arrays(jnp.asarray(n, jnp.float32), jnp.asarray(p, jnp.float32))
+    shape = n.shape
+    out = _binomial_batched(_key_words(key), n.reshape(1, -1), p.reshape(1, -1))
+    return out.reshape(shape).astype(jnp.int32)
+
+
+def multinomial_equal(key: jax.Array, total: jax.Array, bins: int) -> jax.Array:
+    """Spread ``total`` items over ``bins`` equally likely bins: exact Multinomial, int32 (bins,).
+
+    Recursive halving: a segment of m bins holding N items gives Binomial(N, floor(m/2)/m) to its
+    left half. One binomial call per level (ceil(log2 bins) calls), all segments of a level at once.
+    """
+    if bins < 1:
+        raise ValueError(f"bins must be >= 1, got {bins}")
+    counts = jnp.asarray(total, jnp.int32).reshape(1)
+    sizes = [bins]
+    level = 0
+    while any(m > 1 for m in sizes):
+        split = [m for m in sizes if m > 1]
+        left = np.array([m // 2 for m in split], np.float32)
+        idx = np.array([i for i, m in enumerate(sizes) if m > 1])
+        n_split = counts[idx]
+        k = binomial(jax.random.fold_in(key, level), n_split, left / np.array(split, np.float32))
+        new_counts, new_sizes, j = [], [], 0
+        for i, m in enumerate(sizes):
+            if m > 1:
+                new_counts += [k[j], n_split[j] - k[j]]
+                new_sizes += [m // 2, m - m // 2]
+                j += 1
+            else:
+                new_counts.append(counts[i])
+                new_sizes.append(m)
+        counts = jnp.stack(new_counts)
+        sizes = new_sizes
+        level += 1
+    return counts
