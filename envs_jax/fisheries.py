@@ -50,6 +50,9 @@ class FisheriesParams:
     actions: tuple[float, ...] = struct.field(pytree_node=False, default=LOCAL_ACTIONS)
     n_boats: int = struct.field(pytree_node=False, default=10)
     time_aware: bool = struct.field(pytree_node=False, default=False)
+    # "exact" (default) or "normal": the faster normal approximation of catches and spread,
+    # whose effect on the reference scores is measured in tests/test_fisheries.py.
+    sampler: str = struct.field(pytree_node=False, default="exact")
 
     def __post_init__(self):
         values = [getattr(self, name) for name in _LEAVES]
@@ -101,6 +104,7 @@ def validate(p: FisheriesParams) -> None:
         "must be an integer >= 1",
         p.horizon,
     )
+    check(p.sampler in sampling.SAMPLERS, "sampler", f"one of {sampling.SAMPLERS}", p.sampler)
     check(len(p.actions) >= 1, "actions", "needs at least one share", p.actions)
     for share in p.actions:
         check(0 < share <= 1, "actions", "every share must lie in (0, 1]", p.actions)
@@ -135,7 +139,7 @@ class Fisheries(Environment[FisheriesState, FisheriesParams]):
 
     def reset(self, key: jax.Array, params: FisheriesParams):
         total = jnp.floor(jnp.asarray(params.initial_population, jnp.float32)).astype(jnp.int32)
-        fish = sampling.multinomial_equal(key, total, params.n_boats)
+        fish = sampling.multinomial_equal(key, total, params.n_boats, params.sampler)
         state = FisheriesState(fish=fish, season=jnp.int32(0))
         return self.observe(state, params), state
 
@@ -143,14 +147,14 @@ class Fisheries(Environment[FisheriesState, FisheriesParams]):
         key_catch, key_spread = jax.random.split(key)
         share = jnp.asarray(params.actions, jnp.float32)[action]
         fish = state.fish.astype(jnp.float32)
-        catch = sampling.poisson(key_catch, params.efficiency * share * fish)
+        catch = sampling.poisson(key_catch, params.efficiency * share * fish, params.sampler)
         catch = jnp.minimum(catch, state.fish)
         reward = params.reward_scale * (catch - params.fishing_cost * share**2)
 
         remainder = jnp.sum(state.fish - catch)
         collapsed = remainder < params.min_population
         grown = mate(remainder, params)
-        fish_next = sampling.multinomial_equal(key_spread, grown, params.n_boats)
+        fish_next = sampling.multinomial_equal(key_spread, grown, params.n_boats, params.sampler)
         season = state.season + 1
         next_state = FisheriesState(fish=fish_next, season=season)
 

@@ -35,6 +35,8 @@ _U32 = jnp.uint32
 _GOLDEN = np.uint32(0x9E3779B9)
 _INVERSION_TERMS = 48  # mean < 10: P(X >= 48) < 1e-17, far below float32 resolution
 _SMALL_MEAN = 10.0
+_FULL_WIDTH_ATTEMPTS = 4  # unrolled; each rejects with probability about 0.12
+_STRAGGLER_BUFFER = 64
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
@@ -141,81 +143,69 @@ def _rejection_driver(
     consts: dict[str, jax.Array],
     seed0: jax.Array,
     seed1: jax.Array,
-    attempt: Callable[[dict, jax.Array, jax.Array], tuple[jax.Array, jax.Array, jax.Array]],
+    attempt: Callable[[dict, jax.Array, jax.Array], tuple[jax.Array, jax.Array]],
     invert: Callable[[dict, jax.Array], jax.Array],
 ) -> jax.Array:
     """Run a transformed-rejection sampler over flat lanes.
 
-    ``attempt(consts, u, v) -> (k, squeeze_ok, full_ok)``: one proposal and its two tests.
+    ``attempt(consts, u, v) -> (k, accepted)``: one proposal and its acceptance test.
     ``invert(consts, u) -> k``: the inversion sampler for lanes with ``consts["small"]``.
     All arrays are flat ``(lanes,)``. Returns the sample per lane (float32, integer-valued).
+
+    Attempt j of a lane always uses the uniforms of counters (2j, 2j + 1), so the result of a
+    lane does not depend on how the lanes were batched. The first attempts run unrolled over
+    every lane (XLA's CPU while loops are slow); a loop runs only in the rare call where some
+    lane was rejected every time, and the inversion only in a call that has small means.
     """
-    lanes = seed0.shape[0]
     small = consts["small"]
-    u0 = _uniform(seed0, seed1, 0)
-    v0 = _uniform(seed0, seed1, 1)
-    k0, squeeze_ok, _ = attempt(consts, u0, v0)
-    done = squeeze_ok & ~small
-    value = jnp.where(done, k0, 0.0)
-    if lanes == 0:
-        return value
-    buffer = min(lanes, int(math.ceil(0.2 * lanes)) + 32)
+    value = jnp.zeros(seed0.shape, jnp.float32)
+    done = small
+    for j in range(_FULL_WIDTH_ATTEMPTS):
+        k, ok = attempt(consts, _uniform(seed0, seed1, 2 * j), _uniform(seed0, seed1, 2 * j + 1))
+        value = jnp.where(ok & ~done, k, value)
+        done = done | ok
 
-    def round_cond(carry):
-        return ~jnp.all(carry[1])
+    # Lanes rejected every time (about 2e-4 each): finish them in a small buffer, in the rare
+    # call that has any (a full-width loop would cost far more on the CPU).
+    def finish(value_done):
+        def round_body(c):
+            value, done = c
+            (idx,) = jnp.nonzero(~done, size=_STRAGGLER_BUFFER, fill_value=0)
+            valid = jnp.arange(_STRAGGLER_BUFFER) < jnp.sum(~done)
+            sub = jax.tree.map(lambda x: x[idx], consts)
+            s0, s1 = seed0[idx], seed1[idx]
 
-    def round_body(carry):
-        value, done = carry
-        remaining = jnp.sum(~done)
-        (idx,) = jnp.nonzero(~done, size=buffer, fill_value=0)
-        valid = jnp.arange(buffer) < remaining
-        sub = jax.tree.map(lambda c: c[idx], consts)
-        s0, s1 = seed0[idx], seed1[idx]
-        # Inversion lanes are settled in one shot with the attempt-0 uniform.
-        inverted = invert(sub, _uniform(s0, s1, 0))
+            def body(cc):
+                j, k, settled = cc
+                k_new, ok = attempt(sub, _uniform(s0, s1, 2 * j), _uniform(s0, s1, 2 * j + 1))
+                return j + 1, jnp.where(ok & ~settled, k_new, k), settled | ok
 
-        def attempt_cond(c):
-            return ~jnp.all(c[2])
+            start = (jnp.uint32(_FULL_WIDTH_ATTEMPTS), value[idx], ~valid)
+            _, k_sub, _ = jax.lax.while_loop(lambda cc: ~jnp.all(cc[2]), body, start)
+            target = jnp.where(valid, idx, value.shape[0])  # padding writes are dropped
+            return value.at[target].set(k_sub, mode="drop"), done.at[target].set(True, mode="drop")
 
-        def attempt_body(c):
-            j, k, accepted = c
-            u = _uniform(s0, s1, 2 * j)
-            v = _uniform(s0, s1, 2 * j + 1)
-            k_new, _, ok = attempt(sub, u, v)
-            take = ok & ~accepted
-            return j + 1, jnp.where(take, k_new, k), accepted | ok
+        return jax.lax.while_loop(lambda c: ~jnp.all(c[1]), round_body, value_done)
 
-        start = sub["small"] | ~valid  # nothing to do for these
-        _, k_rej, _ = jax.lax.while_loop(
-            attempt_cond,
-            attempt_body,
-            (jnp.uint32(0), jnp.zeros(buffer, jnp.float32), start),
-        )
-        k_sub = jnp.where(sub["small"], inverted, k_rej)
-        # Padding entries point at lane 0; route their writes to a dropped index.
-        target = jnp.where(valid, idx, lanes)
-        value = value.at[target].set(k_sub, mode="drop")
-        done = done.at[target].set(True, mode="drop")
-        return value, done
-
-    value, _ = jax.lax.while_loop(round_cond, round_body, (value, done))
-    return value
+    value, done = jax.lax.cond(jnp.all(done), lambda c: c, finish, (value, done))
+    return jax.lax.cond(
+        jnp.any(small),
+        lambda v: jnp.where(small, invert(consts, _uniform(seed0, seed1, 0)), v),
+        lambda v: v,
+        value,
+    )
 
 
-def _inversion(p0: jax.Array, ratio: Callable[[jax.Array], jax.Array], u: jax.Array) -> jax.Array:
-    """Smallest k with CDF(k) >= u, scanning ``_INVERSION_TERMS`` terms.
+def _inversion(p0: jax.Array, log_ratio_terms: Callable[[jax.Array], jax.Array], u) -> jax.Array:
+    """Smallest k with CDF(k) >= u over ``_INVERSION_TERMS`` terms, without a loop.
 
-    ``p0`` = P(K = 0); ``ratio(k)`` = P(K = k + 1) / P(K = k).
+    ``p0`` = P(K = 0); ``log_ratio_terms(k)`` = log P(K = k) - log P(K = 0) for the trailing
+    axis k = 0.._INVERSION_TERMS-1 (broadcast against a new last axis of ``p0``).
     """
-
-    def body(k, carry):
-        pmf, cdf, count = carry
-        count = count + (cdf < u).astype(jnp.float32)
-        pmf = pmf * ratio(jnp.float32(k))
-        return pmf, cdf + pmf, count
-
-    _, _, count = jax.lax.fori_loop(0, _INVERSION_TERMS, body, (p0, p0, jnp.zeros_like(u)))
-    return count
+    k = jnp.arange(_INVERSION_TERMS, dtype=jnp.float32)
+    pmf = p0[..., None] * jnp.exp(log_ratio_terms(k))
+    cdf = jnp.cumsum(pmf, axis=-1)
+    return jnp.sum(cdf < u[..., None], axis=-1).astype(jnp.float32)
 
 
 # --------------------------------------------------------------------------------------------
@@ -244,11 +234,15 @@ def _poisson_flat(seed0, seed1, lam):
         reject = (k < 0) | ((us < 0.013) & (v > us))
         lhs = jnp.log(v) + c["log_inv_alpha"] - jnp.log(c["a"] / (us * us) + c["b"])
         full = squeeze | (~reject & (lhs <= poisson_log_pmf(jnp.maximum(k, 0.0), c["lam"])))
-        return k, squeeze, full
+        return k, full
 
     def invert(c, u):
-        lam_c = jnp.minimum(c["lam"], _SMALL_MEAN)
-        return _inversion(jnp.exp(-lam_c), lambda k: lam_c / (k + 1.0), u)
+        lam_c = jnp.minimum(c["lam"], _SMALL_MEAN)[..., None]
+        log_lam = jnp.log(jnp.maximum(lam_c, 1e-30))
+        terms = lambda k: jnp.where(lam_c > 0, k * log_lam, jnp.where(k == 0, 0.0, -jnp.inf)) - (
+            jax.lax.lgamma(k + 1.0)
+        )
+        return _inversion(jnp.exp(-lam_c[..., 0]), terms, u)
 
     return _rejection_driver(consts, seed0, seed1, attempt, invert)
 
@@ -289,14 +283,19 @@ def _binomial_flat(seed0, seed1, n, p):
         k_safe = jnp.clip(k, 0.0, c["n"])
         rhs = binomial_log_pmf(k_safe, c["n"], c["p"]) - c["log_pmf_mode"]
         full = squeeze | (inside & (lhs <= rhs))
-        return k, squeeze, full
+        return k, full
 
     def invert(c, u):
-        n_c, p_c = c["n"], c["p"]
-        odds = p_c / (1.0 - p_c)
-        p0 = jnp.exp(n_c * jnp.log1p(-p_c))
-        k = _inversion(p0, lambda k: jnp.maximum(n_c - k, 0.0) / (k + 1.0) * odds, u)
-        return jnp.minimum(k, n_c)
+        n_c, p_c = c["n"][..., None], c["p"][..., None]
+        log_odds = jnp.log(p_c) - jnp.log1p(-p_c)
+        # log C(n, k) via lgamma is accurate here: only k < 48 and means below 10 come this way.
+        log_choose = lambda k: (
+            jax.lax.lgamma(n_c + 1.0) - jax.lax.lgamma(k + 1.0)
+            - jax.lax.lgamma(jnp.maximum(n_c - k, 0.0) + 1.0)
+        )
+        terms = lambda k: jnp.where(k <= n_c, log_choose(k) + k * log_odds, -jnp.inf)
+        p0 = jnp.exp(n_c[..., 0] * jnp.log1p(-p_c[..., 0]))
+        return jnp.minimum(_inversion(p0, terms, u), n_c[..., 0])
 
     k = _rejection_driver(consts, seed0, seed1, attempt, invert)
     k = jnp.where(pp <= 0.0, 0.0, k)
@@ -339,31 +338,73 @@ def _make_batched(flat_fn):
     return batched
 
 
-_poisson_batched = _make_batched(_poisson_flat)
-_binomial_batched = _make_batched(_binomial_flat)
+def _normal(seed0, seed1):
+    """A standard normal from the attempt-0 uniforms (Box-Muller)."""
+    u, v = _uniform(seed0, seed1, 0), _uniform(seed0, seed1, 1)
+    return jnp.sqrt(-2.0 * jnp.log(u)) * jnp.cos(2.0 * math.pi * v)
+
+
+def _with_small_exact(approx, small, exact_small):
+    return jax.lax.cond(
+        jnp.any(small), lambda a: jnp.where(small, exact_small(), a), lambda a: a, approx
+    )
+
+
+def _poisson_normal_flat(seed0, seed1, lam):
+    """Normal approximation with continuity correction for means >= 10 (NOT exact)."""
+    lam = lam.astype(jnp.float32)
+    approx = jnp.maximum(jnp.floor(lam + jnp.sqrt(lam) * _normal(seed0, seed1) + 0.5), 0.0)
+    small = lam < _SMALL_MEAN
+    return _with_small_exact(approx, small, lambda: _poisson_flat(seed0, seed1, lam))
+
+
+def _binomial_normal_flat(seed0, seed1, n, p):
+    """Normal approximation with continuity correction where n min(p, q) >= 10 (NOT exact)."""
+    n = n.astype(jnp.float32)
+    p = p.astype(jnp.float32)
+    mean = n * p
+    sd = jnp.sqrt(n * p * (1.0 - p))
+    approx = jnp.clip(jnp.floor(mean + sd * _normal(seed0, seed1) + 0.5), 0.0, n)
+    small = n * jnp.minimum(p, 1.0 - p) < _SMALL_MEAN
+    return _with_small_exact(approx, small, lambda: _binomial_flat(seed0, seed1, n, p))
+
+
+_BATCHED = {
+    ("poisson", "exact"): _make_batched(_poisson_flat),
+    ("binomial", "exact"): _make_batched(_binomial_flat),
+    ("poisson", "normal"): _make_batched(_poisson_normal_flat),
+    ("binomial", "normal"): _make_batched(_binomial_normal_flat),
+}
+SAMPLERS = ("exact", "normal")
 
 
 def _key_words(key: jax.Array) -> jax.Array:
     return jax.random.bits(key, (1, 2), jnp.uint32)
 
 
-def poisson(key: jax.Array, lam: jax.Array) -> jax.Array:
-    """Exact Poisson(lam) samples, int32, same shape as ``lam`` (lam >= 0)."""
+def poisson(key: jax.Array, lam: jax.Array, sampler: str = "exact") -> jax.Array:
+    """Poisson(lam) samples, int32, same shape as ``lam`` (lam >= 0).
+
+    ``sampler="exact"`` (default) is exact; ``"normal"`` is the faster normal approximation
+    (means below 10 still exact).
+    """
     lam = jnp.asarray(lam, jnp.float32)
     shape = lam.shape
-    out = _poisson_batched(_key_words(key), lam.reshape(1, -1))
+    out = _BATCHED["poisson", sampler](_key_words(key), lam.reshape(1, -1))
     return out.reshape(shape).astype(jnp.int32)
 
 
-def binomial(key: jax.Array, n: jax.Array, p: jax.Array) -> jax.Array:
-    """Exact Binomial(n, p) samples, int32; n >= 0 integer-valued, 0 <= p <= 1."""
+def binomial(key: jax.Array, n: jax.Array, p: jax.Array, sampler: str = "exact") -> jax.Array:
+    """Binomial(n, p) samples, int32; n >= 0 integer-valued, 0 <= p <= 1 (see ``poisson``)."""
     n, p = jnp.broadcast_arrays(jnp.asarray(n, jnp.float32), jnp.asarray(p, jnp.float32))
     shape = n.shape
-    out = _binomial_batched(_key_words(key), n.reshape(1, -1), p.reshape(1, -1))
+    out = _BATCHED["binomial", sampler](_key_words(key), n.reshape(1, -1), p.reshape(1, -1))
     return out.reshape(shape).astype(jnp.int32)
 
 
-def multinomial_equal(key: jax.Array, total: jax.Array, bins: int) -> jax.Array:
+def multinomial_equal(
+    key: jax.Array, total: jax.Array, bins: int, sampler: str = "exact"
+) -> jax.Array:
     """Spread ``total`` items over ``bins`` equally likely bins: exact Multinomial, int32 (bins,).
 
     Recursive halving: a segment of m bins holding N items gives Binomial(N, floor(m/2)/m) to its
@@ -379,7 +420,8 @@ def multinomial_equal(key: jax.Array, total: jax.Array, bins: int) -> jax.Array:
         left = np.array([m // 2 for m in split], np.float32)
         idx = np.array([i for i, m in enumerate(sizes) if m > 1])
         n_split = counts[idx]
-        k = binomial(jax.random.fold_in(key, level), n_split, left / np.array(split, np.float32))
+        p_left = left / np.array(split, np.float32)
+        k = binomial(jax.random.fold_in(key, level), n_split, p_left, sampler)
         new_counts, new_sizes, j = [], [], 0
         for i, m in enumerate(sizes):
             if m > 1:
