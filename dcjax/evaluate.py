@@ -1,6 +1,8 @@
 """Policies and the vmapped evaluator.
 
-A policy is a pure function ``policy(key, obs) -> action``. The evaluator runs ``num_episodes``
+A policy is a pure function ``policy(key, obs, theta) -> action``; ``theta`` is whatever data
+the policy reads (network parameters, a table, an action index), passed at run time so one
+compiled evaluator serves many policies of one kind. The evaluator runs ``num_episodes``
 independent episodes under ``vmap`` (each a ``lax.scan`` over the episode limit, frozen after the
 episode ends) and reports the paper's score: the undiscounted episode return, averaged over
 agents when the reward is a vector (fisheries: ``sum_t mean_i r_i``).
@@ -10,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -17,12 +20,23 @@ import numpy as np
 
 from envs_jax.core import Discrete, Environment, MultiDiscrete
 
-Policy = Callable[[jax.Array, jax.Array], jax.Array]
+Policy = Callable[[jax.Array, jax.Array, Any], jax.Array]
 
 
 def random_policy(space: Discrete | MultiDiscrete) -> Policy:
     """Uniformly random actions (for the boats: an independent choice per boat)."""
-    return lambda key, obs: space.sample(key)
+    return lambda key, obs, theta=None: space.sample(key)
+
+
+def fixed_or_random_policy(space: Discrete | MultiDiscrete) -> Policy:
+    """``theta`` = an action index every agent always takes, or -1 for uniformly random."""
+    shape = (space.num_agents,) if isinstance(space, MultiDiscrete) else ()
+
+    def policy(key, obs, theta):
+        fixed = jnp.full(shape, theta, jnp.int32)
+        return jnp.where(theta < 0, space.sample(key), fixed)
+
+    return policy
 
 
 def fixed_policy(space: Discrete | MultiDiscrete, action: int) -> Policy:
@@ -31,7 +45,7 @@ def fixed_policy(space: Discrete | MultiDiscrete, action: int) -> Policy:
         raise ValueError(f"action index {action} outside 0..{space.n - 1}")
     shape = (space.num_agents,) if isinstance(space, MultiDiscrete) else ()
     const = jnp.full(shape, action, jnp.int32)
-    return lambda key, obs: const
+    return lambda key, obs, theta=None: const
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,20 +73,20 @@ class EvalResult:
 
 
 def rollout(env: Environment, params, policy: Policy, max_steps: int) -> Callable:
-    """``episode(key) -> (score, length, flags)`` for one episode of at most ``max_steps``."""
+    """``episode(key, theta) -> (score, length, flags)``: one episode of at most ``max_steps``."""
 
-    def episode(key):
+    def episode(key, theta):
         key_reset, key_run = jax.random.split(key)
         obs, state = env.reset(key_reset, params)
         info0 = jax.eval_shape(
-            lambda: env.step(key_run, state, policy(key_run, obs), params)[-1]
+            lambda: env.step(key_run, state, policy(key_run, obs, theta), params)[-1]
         )
         flag_names = [k for k, v in info0.items() if v.dtype == jnp.bool_ and v.shape == ()]
 
         def step(carry, key_t):
             obs, state, alive, score, length, flags = carry
             key_act, key_env = jax.random.split(key_t)
-            action = policy(key_act, obs)
+            action = policy(key_act, obs, theta)
             obs2, state2, reward, terminated, truncated, info = env.step(
                 key_env, state, action, params
             )
@@ -94,6 +108,32 @@ def rollout(env: Environment, params, policy: Policy, max_steps: int) -> Callabl
     return episode
 
 
+def make_evaluator(
+    env: Environment, params, policy: Policy, num_episodes: int, max_steps: int
+) -> Callable[[jax.Array, Any], EvalResult]:
+    """Compile once: ``run(key, theta) -> EvalResult`` over ``num_episodes`` parallel episodes."""
+    if num_episodes < 1:
+        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
+    if max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    episode = rollout(env, params, policy, max_steps)
+
+    @jax.jit
+    def batch(key, theta):
+        keys = jax.random.split(key, num_episodes)
+        return jax.vmap(episode, in_axes=(0, None))(keys, theta)
+
+    def run(key: jax.Array, theta: Any = None) -> EvalResult:
+        scores, lengths, flags = batch(key, theta)
+        return EvalResult(
+            scores=np.asarray(scores),
+            lengths=np.asarray(lengths),
+            flags={k: np.asarray(v) for k, v in flags.items()},
+        )
+
+    return run
+
+
 def evaluate(
     key: jax.Array,
     env: Environment,
@@ -101,17 +141,7 @@ def evaluate(
     policy: Policy,
     num_episodes: int,
     max_steps: int,
+    theta: Any = None,
 ) -> EvalResult:
     """Run ``num_episodes`` episodes in parallel (one jitted, vmapped program)."""
-    if num_episodes < 1:
-        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
-    if max_steps < 1:
-        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
-    episode = rollout(env, params, policy, max_steps)
-    keys = jax.random.split(key, num_episodes)
-    scores, lengths, flags = jax.jit(jax.vmap(episode))(keys)
-    return EvalResult(
-        scores=np.asarray(scores),
-        lengths=np.asarray(lengths),
-        flags={k: np.asarray(v) for k, v in flags.items()},
-    )
+    return make_evaluator(env, params, policy, num_episodes, max_steps)(key, theta)

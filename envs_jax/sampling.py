@@ -158,12 +158,14 @@ def _rejection_driver(
     lane was rejected every time, and the inversion only in a call that has small means.
     """
     small = consts["small"]
-    value = jnp.zeros(seed0.shape, jnp.float32)
-    done = small
-    for j in range(_FULL_WIDTH_ATTEMPTS):
-        k, ok = attempt(consts, _uniform(seed0, seed1, 2 * j), _uniform(seed0, seed1, 2 * j + 1))
-        value = jnp.where(ok & ~done, k, value)
-        done = done | ok
+    # All first attempts at once, on a trailing attempt axis: one kernel to compile, not four.
+    counters = 2 * jnp.arange(_FULL_WIDTH_ATTEMPTS, dtype=jnp.uint32)
+    wide = jax.tree.map(lambda c: c[:, None], consts)
+    s0, s1 = seed0[:, None], seed1[:, None]
+    k, ok = attempt(wide, _uniform(s0, s1, counters), _uniform(s0, s1, counters + 1))
+    first = jnp.argmax(ok, axis=1)
+    value = jnp.take_along_axis(k, first[:, None], axis=1)[:, 0]
+    done = small | jnp.any(ok, axis=1)
 
     # Lanes rejected every time (about 2e-4 each): finish them in a small buffer, in the rare
     # call that has any (a full-width loop would cost far more on the CPU).
