@@ -78,15 +78,17 @@ class Box:
 
 
 def is_concrete(value: Any) -> bool:
-    """True for a value known at trace time (Python or NumPy number, concrete jax array).
+    """True for a scalar value known at trace time (Python or NumPy number, concrete array).
 
     Params dataclasses validate themselves at construction; JAX also rebuilds them from leaves
     that are tracers or placeholders (inside jit, vmap's axis specs), where there is nothing to
     validate. Those are skipped.
     """
-    if isinstance(value, bool | int | float | np.number | np.ndarray):
+    if isinstance(value, bool | int | float | np.number):
         return True
-    return isinstance(value, jax.Array) and not isinstance(value, jax.core.Tracer)
+    if isinstance(value, np.ndarray | jax.Array) and not isinstance(value, jax.core.Tracer):
+        return np.ndim(value) == 0  # a stacked batch of parameter sets is not re-validated
+    return False
 
 
 def check(condition: bool, field: str, message: str, value: Any) -> None:

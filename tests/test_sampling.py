@@ -1,0 +1,100 @@
+"""The exact samplers against NumPy's and scipy's references."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats
+
+from envs_jax import sampling
+
+
+@pytest.fixture(scope="module")
+def draw():
+    poisson = jax.jit(jax.vmap(lambda k, lam: sampling.poisson(k, lam), in_axes=(0, None)))
+    binomial = jax.jit(jax.vmap(lambda k, n, p: sampling.binomial(k, n, p), in_axes=(0, None, None)))
+    return poisson, binomial
+
+
+@pytest.mark.parametrize("lam", [0.0, 0.7, 4.0, 9.99, 10.0, 37.5, 1470.0, 14700.0])
+def test_poisson_moments_match_numpy(draw, lam):
+    poisson, _ = draw
+    x = np.asarray(poisson(jax.random.split(jax.random.key(1), 4000), jnp.full((10,), lam)))
+    x = x.ravel().astype(np.float64)
+    ref = np.random.default_rng(0).poisson(lam, size=x.size).astype(np.float64)
+    n = x.size
+    # mean within 5 standard errors; variance within 5 standard errors of the variance
+    assert abs(x.mean() - lam) < 5 * np.sqrt(max(lam, 1e-12) / n) + 1e-12
+    var_se = np.sqrt((2 * lam**2 + lam) / n)
+    assert abs(x.var() - lam) < 5 * var_se + 1e-12
+    assert abs(ref.var() - lam) < 5 * var_se + 1e-12  # the reference passes the same test
+
+
+@pytest.mark.parametrize("lam", [3.0, 25.0, 1470.0])
+def test_poisson_distribution_chi_square(draw, lam):
+    poisson, _ = draw
+    x = np.asarray(poisson(jax.random.split(jax.random.key(2), 5000), jnp.full((8,), lam))).ravel()
+    lo, hi = stats.poisson.ppf([1e-3, 1 - 1e-3], lam)
+    edges = np.unique(np.linspace(lo, hi + 1, 25).round())
+    observed, _ = np.histogram(x, bins=np.concatenate([[-np.inf], edges, [np.inf]]))
+    cdf = stats.poisson.cdf(np.concatenate([edges - 1, [np.inf]]), lam)
+    expected = np.diff(np.concatenate([[0.0], cdf])) * x.size
+    keep = expected > 5
+    chi2 = np.sum((observed[keep] - expected[keep]) ** 2 / expected[keep])
+    assert stats.chi2.sf(chi2, keep.sum() - 1) > 1e-4
+
+
+@pytest.mark.parametrize(
+    "n,p", [(0, 0.5), (7, 0.3), (40, 0.2), (100, 0.5), (2000, 0.004), (150000, 0.5), (300, 0.9)]
+)
+def test_binomial_moments(draw, n, p):
+    _, binomial = draw
+    x = np.asarray(binomial(jax.random.split(jax.random.key(3), 4000), jnp.full((10,), n), p))
+    x = x.ravel().astype(np.float64)
+    assert x.min() >= 0 and x.max() <= n
+    mean, var = n * p, n * p * (1 - p)
+    assert abs(x.mean() - mean) < 5 * np.sqrt(var / x.size) + 1e-12
+    assert abs(x.var() - var) < 5 * np.sqrt(2 * var**2 / x.size) + 0.05 * var + 1e-12
+
+
+def test_multinomial_sums_and_covariance():
+    f = jax.jit(jax.vmap(lambda k: sampling.multinomial_equal(k, 150000, 10)))
+    m = np.asarray(f(jax.random.split(jax.random.key(4), 4000))).astype(np.float64)
+    assert np.all(m.sum(axis=1) == 150000) and m.min() >= 0
+    ref = np.random.default_rng(1).multinomial(150000, [0.1] * 10, size=4000).astype(np.float64)
+    var = 150000 * 0.1 * 0.9
+    for sample in (m, ref):
+        assert np.all(np.abs(sample.mean(0) - 15000) < 5 * np.sqrt(var / 4000))
+        assert np.all(np.abs(sample.var(0) / var - 1) < 0.12)
+        assert abs(np.corrcoef(sample[:, 0], sample[:, 1])[0, 1] + 1 / 9) < 0.06
+
+
+def test_multinomial_one_bin_and_odd_bins():
+    assert int(sampling.multinomial_equal(jax.random.key(0), 123, 1)[0]) == 123
+    m = sampling.multinomial_equal(jax.random.key(0), 1001, 7)
+    assert m.shape == (7,) and int(m.sum()) == 1001
+
+
+def test_same_key_same_sample_alone_or_batched():
+    keys = jax.random.split(jax.random.key(5), 64)
+    lam = jnp.linspace(0.0, 3000.0, 640).reshape(64, 10)
+    batched = jax.vmap(sampling.poisson)(keys, lam)
+    alone = jnp.stack([sampling.poisson(keys[i], lam[i]) for i in range(0, 64, 9)])
+    np.testing.assert_array_equal(np.asarray(batched[::9]), np.asarray(alone))
+    nested = jax.vmap(jax.vmap(sampling.poisson))(keys.reshape(8, 8), lam.reshape(8, 8, 10))
+    np.testing.assert_array_equal(np.asarray(nested).reshape(64, 10), np.asarray(batched))
+
+
+def test_log_pmfs_against_scipy():
+    k = jnp.array([0.0, 1.0, 5.0, 14.0, 16.0, 980.0, 1000.0, 1100.0, 150.0])
+    lam = jnp.float32(1000.0)
+    np.testing.assert_allclose(
+        sampling.poisson_log_pmf(k, lam), stats.poisson.logpmf(np.asarray(k), 1000.0), atol=2e-3
+    )
+    kb = jnp.array([0.0, 3.0, 29000.0, 30000.0, 31000.0, 60000.0])
+    np.testing.assert_allclose(
+        sampling.binomial_log_pmf(kb, 60000.0, 0.5),
+        stats.binom.logpmf(np.asarray(kb), 60000, 0.5),
+        rtol=1e-5,
+        atol=5e-3,
+    )
