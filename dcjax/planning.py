@@ -42,7 +42,7 @@ _BINS = 64  # Poisson bins per (state, share): +-7 standard deviations
 
 
 def joint_multisets(n_boats: int, n_local: int) -> np.ndarray:
-    """All multisets of ``n_boats`` local actions as counts, shape (J, n_local), J = C(n+L-1, L-1)."""
+    """Every multiset of ``n_boats`` local actions as counts: (J, n_local), J = C(n+L-1, L-1)."""
     combos = itertools.combinations_with_replacement(range(n_local), n_boats)
     return np.array([np.bincount(c, minlength=n_local) for c in combos], np.int64)
 
@@ -93,10 +93,16 @@ class AggregateModel:
         return float(np.interp(stock, self.grid, value))
 
 
-def build(params: FisheriesParams, grid_size: int = 1000) -> AggregateModel:
-    """Discretise ``params``' model on ``grid_size`` total-stock points (integer grid if finer)."""
+def build(params: FisheriesParams, grid_size: int = 1000, bins: int = _BINS) -> AggregateModel:
+    """Discretise ``params``' model on ``grid_size`` total-stock points (integer grid if finer).
+
+    ``bins``: catch bins per (state, share) over +-7 standard deviations; single integers (exact)
+    wherever ``14 sd + 6 <= bins``.
+    """
     if grid_size < 2:
         raise ValueError(f"grid_size must be >= 2, got {grid_size}")
+    if bins < 8:
+        raise ValueError(f"bins must be >= 8, got {bins}")
     n = params.n_boats
     f_max = float(params.max_population)
     lo = math.ceil(float(params.min_population))
@@ -127,9 +133,9 @@ def build(params: FisheriesParams, grid_size: int = 1000) -> AggregateModel:
     for s_idx, s in enumerate(distinct):
         mu = eff * s * grid / n  # (G,)
         sd = np.sqrt(mu)
-        width = np.maximum(1.0, np.ceil((14.0 * sd + 6.0) / _BINS))
+        width = np.maximum(1.0, np.ceil((14.0 * sd + 6.0) / bins))
         start = np.maximum(0.0, np.floor(mu - 7.0 * sd) - 3.0)
-        b = np.arange(_BINS)
+        b = np.arange(bins)
         lo_t = start[:, None] + b[None, :] * width[:, None]
         hi_t = lo_t + width[:, None] - 1.0
         survive_max = np.floor(grid - float(params.min_population))[:, None]

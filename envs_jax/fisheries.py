@@ -119,9 +119,7 @@ def multi_boat(**overrides: Any) -> FisheriesParams:
 
 def single_boat(**overrides: Any) -> FisheriesParams:
     """The local problem: the global one scaled to one region (same C = n / f_max)."""
-    base = dict(
-        initial_population=1.5e4, max_population=3e4, min_population=20.0, n_boats=1
-    )
+    base = dict(initial_population=1.5e4, max_population=3e4, min_population=20.0, n_boats=1)
     return FisheriesParams(**{**base, **overrides})
 
 

@@ -241,8 +241,9 @@ def _poisson_flat(seed0, seed1, lam):
     def invert(c, u):
         lam_c = jnp.minimum(c["lam"], _SMALL_MEAN)[..., None]
         log_lam = jnp.log(jnp.maximum(lam_c, 1e-30))
-        terms = lambda k: jnp.where(lam_c > 0, k * log_lam, jnp.where(k == 0, 0.0, -jnp.inf)) - (
-            jax.lax.lgamma(k + 1.0)
+        terms = lambda k: (
+            jnp.where(lam_c > 0, k * log_lam, jnp.where(k == 0, 0.0, -jnp.inf))
+            - (jax.lax.lgamma(k + 1.0))
         )
         return _inversion(jnp.exp(-lam_c[..., 0]), terms, u)
 
@@ -292,7 +293,8 @@ def _binomial_flat(seed0, seed1, n, p):
         log_odds = jnp.log(p_c) - jnp.log1p(-p_c)
         # log C(n, k) via lgamma is accurate here: only k < 48 and means below 10 come this way.
         log_choose = lambda k: (
-            jax.lax.lgamma(n_c + 1.0) - jax.lax.lgamma(k + 1.0)
+            jax.lax.lgamma(n_c + 1.0)
+            - jax.lax.lgamma(k + 1.0)
             - jax.lax.lgamma(jnp.maximum(n_c - k, 0.0) + 1.0)
         )
         terms = lambda k: jnp.where(k <= n_c, log_choose(k) + k * log_odds, -jnp.inf)

@@ -41,7 +41,9 @@ def dp_references(params, grids: tuple[int, ...]) -> tuple[dict, planning.Aggreg
         uniform = planning.solve_stationary(model, uniform_only=True)
         time_aware = planning.solve_time_aware(model)
         rows[size] = {
-            "stationary": model.interpolate(planning.evaluate_finite(model, stationary.policy), start),
+            "stationary": model.interpolate(
+                planning.evaluate_finite(model, stationary.policy), start
+            ),
             "stationary_uniform": model.interpolate(
                 planning.evaluate_finite(model, uniform.policy), start
             ),
@@ -126,7 +128,10 @@ def main(argv=None) -> None:
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--out", type=Path, required=True)
     b.add_argument(
-        "--grids", type=positive_int, nargs="+", default=[500, 1000, 2000],
+        "--grids",
+        type=positive_int,
+        nargs="+",
+        default=[500, 1000, 2000],
         help="DP grid sizes, coarse to fine (the last is used, the difference is the error)",
     )
     args = parser.parse_args(argv)

@@ -85,7 +85,9 @@ def test_invariants_and_reward_formula():
     for t in range(30):
         actions = jax.random.randint(jax.random.key(100 + t), (256, 10), 0, 4)
         fish_before = np.asarray(state.fish)
-        obs, state, reward, term, trunc, info = step(jax.random.split(keys[t], 256), state, actions, p)
+        obs, state, reward, term, trunc, info = step(
+            jax.random.split(keys[t], 256), state, actions, p
+        )
         catch = np.asarray(info["catch"])
         assert np.all(catch >= 0) and np.all(catch <= fish_before)
         assert np.all(np.asarray(state.fish) >= 0)
@@ -93,8 +95,9 @@ def test_invariants_and_reward_formula():
         np.testing.assert_allclose(
             np.asarray(reward), (10 / 3e5) * (catch - 1e3 * share**2), rtol=1e-5, atol=1e-6
         )
-        np.testing.assert_allclose(np.asarray(info["global_reward"]), np.asarray(reward).sum(1),
-                                   rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(
+            np.asarray(info["global_reward"]), np.asarray(reward).sum(1), rtol=1e-5, atol=1e-6
+        )
         remainder = (fish_before - catch).sum(1)
         np.testing.assert_array_equal(np.asarray(term), remainder < 200)
         alive = ~np.asarray(term)

@@ -12,7 +12,9 @@ from envs_jax import sampling
 @pytest.fixture(scope="module")
 def draw():
     poisson = jax.jit(jax.vmap(lambda k, lam: sampling.poisson(k, lam), in_axes=(0, None)))
-    binomial = jax.jit(jax.vmap(lambda k, n, p: sampling.binomial(k, n, p), in_axes=(0, None, None)))
+    binomial = jax.jit(
+        jax.vmap(lambda k, n, p: sampling.binomial(k, n, p), in_axes=(0, None, None))
+    )
     return poisson, binomial
 
 
