@@ -23,6 +23,10 @@ from envs_jax.core import Discrete, Environment, MultiDiscrete
 Policy = Callable[[jax.Array, jax.Array, Any], jax.Array]
 
 
+def _action_shape(space: Discrete | MultiDiscrete) -> tuple[int, ...]:
+    return (space.num_agents,) if isinstance(space, MultiDiscrete) else ()
+
+
 def random_policy(space: Discrete | MultiDiscrete) -> Policy:
     """Uniformly random actions (for the boats: an independent choice per boat)."""
     return lambda key, obs, theta=None: space.sample(key)
@@ -30,7 +34,7 @@ def random_policy(space: Discrete | MultiDiscrete) -> Policy:
 
 def fixed_or_random_policy(space: Discrete | MultiDiscrete) -> Policy:
     """``theta`` = an action index every agent always takes, or -1 for uniformly random."""
-    shape = (space.num_agents,) if isinstance(space, MultiDiscrete) else ()
+    shape = _action_shape(space)
 
     def policy(key, obs, theta):
         fixed = jnp.full(shape, theta, jnp.int32)
@@ -43,8 +47,7 @@ def fixed_policy(space: Discrete | MultiDiscrete, action: int) -> Policy:
     """Always the same action index (for the boats: every boat takes it)."""
     if not 0 <= action < space.n:
         raise ValueError(f"action index {action} outside 0..{space.n - 1}")
-    shape = (space.num_agents,) if isinstance(space, MultiDiscrete) else ()
-    const = jnp.full(shape, action, jnp.int32)
+    const = jnp.full(_action_shape(space), action, jnp.int32)
     return lambda key, obs, theta=None: const
 
 

@@ -106,8 +106,9 @@ def build(params: FisheriesParams, grid_size: int = 1000, bins: int = _BINS) -> 
     n = params.n_boats
     f_max = float(params.max_population)
     lo = math.ceil(float(params.min_population))
-    remainders = np.linspace(0, max(float(params.initial_population), 3 * f_max), 200001)
-    peak = float(np.max(mate(remainders, params)))
+    # F exp(G (1 - F / f_max)) peaks at F = f_max / G: no stock after mating exceeds this.
+    growth = float(params.growth_rate)
+    peak = f_max / growth * math.exp(growth - 1.0)
     hi = math.ceil(max(float(params.initial_population), peak)) + 1
     if grid_size >= hi - lo + 1:
         grid = np.arange(lo, hi + 1, dtype=np.float64)

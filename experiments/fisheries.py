@@ -87,8 +87,9 @@ def baselines(episodes: int, out: Path, seed: int = 0, grids=(500, 1000, 2000)) 
             "dp_predicted": finest[kind],
             "discretisation_error": abs(finest[kind] - previous[kind]) if previous else None,
         }
+    # The layout: one entry per policy at the top level, then the context.
     payload = {
-        "scores": results,
+        **results,
         "paper": PAPER_SCORES,
         "dp_grid_refinement": {str(k): v for k, v in dp_rows.items()},
         "settings": {
@@ -96,21 +97,21 @@ def baselines(episodes: int, out: Path, seed: int = 0, grids=(500, 1000, 2000)) 
             "seed": seed,
             "env": "fisheries, 10 boats (paper parameters)",
             "sampler": params.sampler,
+            "policies": list(results),
             "dp_grids": list(grids),
             "score": "undiscounted 100-season sum of the mean individual reward",
             "machine": machine(),
             "wall_time_s": time.perf_counter() - t0,
         },
     }
-    # The flat layout: one entry per policy at the top level too.
-    payload.update(results)
     write_json(out / "baselines.json", payload)
     return payload
 
 
 def print_table(payload: dict) -> None:
     print(f"{'policy':<16}{'mean':>9}{'stderr':>9}{'paper':>9}{'DP pred.':>10}")
-    for name, row in payload["scores"].items():
+    for name in payload["settings"]["policies"]:
+        row = payload[name]
         paper = payload["paper"].get(name)
         pred = row.get("dp_predicted")
         print(
