@@ -1,9 +1,12 @@
 """Environment throughput: env steps per second, JAX (vmapped, jitted scan) vs a NumPy loop.
 
-``python -m benchmarks.env_throughput --env fisheries --out DIR`` writes
-``DIR/env_throughput.json``: for 1, 64, 1024 and 4096 parallel environments, random policy,
-auto-reset, the median of several timed runs of one jitted ``lax.scan``; beside it, in the same
-run, a plain NumPy one-environment-at-a-time loop of the same model.
+``python -m benchmarks.env_throughput --env fisheries|crosswalk --out DIR`` writes
+``DIR/env_throughput_<env>.json``: for 1, 64, 1024 and 4096 parallel environments, uniformly
+random actions, auto-reset, the median of several timed runs of one jitted ``lax.scan``; beside
+it, in the same run, a plain NumPy one-environment-at-a-time loop of the same model.
+
+Fisheries runs the exact and the normal sampler; the crosswalk its training and evaluation
+configurations (10 pedestrian slots).
 """
 
 from __future__ import annotations
@@ -16,23 +19,23 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from envs_jax.fisheries import Fisheries, multi_boat
+from envs_jax import crosswalk, fisheries
+from envs_jax.core import Environment, MultiDiscrete
 from experiments.common import machine, positive_int, write_json
 
 
-def jax_throughput(params, num_envs: int, steps: int, repeats: int) -> dict:
-    env = Fisheries()
-    n = params.n_boats
-    n_actions = len(params.actions)
+def jax_throughput(env: Environment, params, num_envs: int, steps: int, repeats: int) -> dict:
+    space = env.action_space(params)
+    action_shape = (num_envs, space.num_agents) if isinstance(space, MultiDiscrete) else (num_envs,)
+    step = jax.vmap(env.step_autoreset, in_axes=(0, 0, 0, None))
 
     @jax.jit
-    def run(key):
-        obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, num_envs), params)
+    def run(key, params):
+        _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, num_envs), params)
 
         def body(state, key_t):
             key_a, key_s = jax.random.split(key_t)
-            action = jax.random.randint(key_a, (num_envs, n), 0, n_actions)
-            step = jax.vmap(env.step_autoreset, in_axes=(0, 0, 0, None))
+            action = jax.random.randint(key_a, action_shape, 0, space.n)
             _, state, reward, *_ = step(jax.random.split(key_s, num_envs), state, action, params)
             return state, reward.sum()
 
@@ -40,12 +43,12 @@ def jax_throughput(params, num_envs: int, steps: int, repeats: int) -> dict:
         return rewards.sum()
 
     t0 = time.perf_counter()
-    run(jax.random.key(0)).block_until_ready()
+    run(jax.random.key(0), params).block_until_ready()
     compile_s = time.perf_counter() - t0
     times = []
     for i in range(repeats):
         t0 = time.perf_counter()
-        run(jax.random.key(i + 1)).block_until_ready()
+        run(jax.random.key(i + 1), params).block_until_ready()
         times.append(time.perf_counter() - t0)
     median = float(np.median(times))
     return {
@@ -58,8 +61,11 @@ def jax_throughput(params, num_envs: int, steps: int, repeats: int) -> dict:
     }
 
 
-def numpy_throughput(params, total_steps: int) -> dict:
-    """The same model, one environment at a time, in plain NumPy."""
+# --------------------------------------------------------------------------------------------
+# Plain NumPy loops, one environment at a time
+
+
+def numpy_fisheries(params: fisheries.FisheriesParams, total_steps: int) -> dict:
     rng = np.random.default_rng(0)
     n = params.n_boats
     shares = np.asarray(params.actions)
@@ -86,46 +92,125 @@ def numpy_throughput(params, total_steps: int) -> dict:
     return {"steps": total_steps, "seconds": elapsed, "steps_per_s": total_steps / elapsed}
 
 
+def numpy_crosswalk(p: crosswalk.CrosswalkParams, total_steps: int) -> dict:
+    """The crosswalk model written directly with NumPy arrays over the pedestrian slots."""
+    rng = np.random.default_rng(0)
+    n, dt, substeps = p.max_peds, p.sim_dt, p.substeps
+    accels = np.asarray(p.accelerations)
+    ox0, ox1, oy0, oy1 = p.obstacle
+
+    def reset():
+        state = {
+            "x": p.ego_start_x,
+            "v": rng.uniform(*p.ego_start_v),
+            "px": rng.uniform(*p.ped_x, size=n),
+            "py": rng.integers(p.ped_y[0], p.ped_y[1] + 1, size=n).astype(float),
+            "pv": rng.uniform(0.0, p.ped_start_v_max, size=n),
+            "t": 0,
+        }
+        state["on"] = (rng.random(n) < p.p_birth) & (rng.random() >= p.no_ped_prob)
+        return state
+
+    def observe(s):
+        fx = s["x"] + p.ego_length / 2
+        dx, dy = s["px"] - fx, s["py"]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tx = np.sort(np.stack([(ox0 - fx) / dx, (ox1 - fx) / dx]), axis=0)
+            ty = np.sort(np.stack([oy0 / dy, oy1 / dy]), axis=0)
+        t_in = np.maximum.reduce([np.zeros(n), tx[0], ty[0]])
+        t_out = np.minimum.reduce([np.ones(n), tx[1], ty[1]])
+        seen = s["on"] & ~(t_in <= t_out)
+        y = np.where(seen, s["py"] + p.pos_noise * rng.standard_normal(n), crosswalk.ABSENT_Y)
+        v = np.where(seen, s["pv"] + p.vel_noise * rng.standard_normal(n), crosswalk.ABSENT_V)
+        return np.concatenate([[s["x"] / 37, s["v"] / 8], np.stack([y / 5, v / 2], 1).ravel()])
+
+    s = reset()
+    observe(s)
+    t0 = time.perf_counter()
+    for _ in range(total_steps):
+        a = accels[rng.integers(len(accels))]
+        done = False
+        for _sub in range(substeps):
+            s["x"] = max(s["x"], s["x"] + s["v"] * dt + 0.5 * a * dt * dt)
+            s["v"] = min(max(s["v"] + a * dt, 0.0), p.ego_max_v)
+            s["py"] = np.minimum(s["py"] + s["pv"] * dt, p.ped_exit_y)
+            s["pv"] = p.ped_desired_v + p.ped_speed_noise * rng.integers(-1, 2, size=n)
+            s["on"] &= s["py"] < p.ped_exit_y
+            hit = np.any(s["on"] & (np.abs(s["x"] - s["px"]) < 2.5) & (np.abs(s["py"]) < 1.4))
+            if hit or s["x"] >= p.goal_x:
+                done = True
+                break
+        s["t"] += 1
+        if done or s["t"] >= p.max_steps:
+            s = reset()
+        observe(s)
+    elapsed = time.perf_counter() - t0
+    return {"steps": total_steps, "seconds": elapsed, "steps_per_s": total_steps / elapsed}
+
+
+# --------------------------------------------------------------------------------------------
+
+ENVS = {
+    "fisheries": {
+        "env": fisheries.Fisheries,
+        "description": "fisheries (10 boats, paper parameters), random policy, auto-reset",
+        "variants": {
+            "exact": fisheries.multi_boat(),
+            "normal": fisheries.multi_boat(sampler="normal"),
+        },
+        "numpy": lambda steps: numpy_fisheries(fisheries.multi_boat(), steps),
+    },
+    "crosswalk": {
+        "env": crosswalk.Crosswalk,
+        "description": "occluded crosswalk (10 pedestrian slots), random policy, auto-reset",
+        "variants": {"train": crosswalk.train(), "eval": crosswalk.evaluation()},
+        "numpy": lambda steps: numpy_crosswalk(crosswalk.train(), steps),
+    },
+}
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m benchmarks.env_throughput", description=__doc__
     )
-    parser.add_argument("--env", choices=["fisheries"], default="fisheries")
+    parser.add_argument("--env", choices=sorted(ENVS), default="fisheries")
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--envs", type=positive_int, nargs="+", default=[1, 64, 1024, 4096])
     parser.add_argument(
-        "--samplers", nargs="+", choices=["exact", "normal"], default=["exact", "normal"]
+        "--variants", nargs="+", help="fisheries: exact normal; crosswalk: train eval (default all)"
     )
     parser.add_argument("--repeats", type=positive_int, default=5)
     parser.add_argument("--numpy-steps", type=positive_int, default=20000)
     args = parser.parse_args(argv)
+    spec = ENVS[args.env]
+    variants = args.variants or list(spec["variants"])
+    unknown = sorted(set(variants) - set(spec["variants"]))
+    if unknown:
+        parser.error(f"unknown variants {unknown} for {args.env}: one of {list(spec['variants'])}")
 
-    numpy_row = numpy_throughput(multi_boat(), args.numpy_steps)
+    numpy_row = spec["numpy"](args.numpy_steps)
     print(f"numpy loop: {numpy_row['steps_per_s']:,.0f} steps/s")
+    env = spec["env"]()
     rows = []
-    for sampler in args.samplers:
-        params = multi_boat(sampler=sampler)
+    for variant in variants:
+        params = spec["variants"][variant]
         for num_envs in args.envs:
             # Keep each timed run around 0.3-1 s of work.
-            steps = int(np.clip(200_000 // num_envs, 20, 2000))
-            row = jax_throughput(params, num_envs, steps, args.repeats)
-            row["sampler"] = sampler
+            steps = int(np.clip(400_000 // num_envs, 20, 2000))
+            row = jax_throughput(env, params, num_envs, steps, args.repeats)
+            row["variant"] = variant
             row["speedup_vs_numpy"] = row["steps_per_s"] / numpy_row["steps_per_s"]
             rows.append(row)
             print(
-                f"{sampler:>6} sampler, {num_envs:>5} envs: {row['steps_per_s']:>12,.0f} steps/s "
+                f"{variant:>6}, {num_envs:>5} envs: {row['steps_per_s']:>12,.0f} steps/s "
                 f"({row['speedup_vs_numpy']:.1f}x numpy)"
             )
+    out = args.out / f"env_throughput_{args.env}.json"
     write_json(
-        args.out / "env_throughput.json",
-        {
-            "env": "fisheries (10 boats, paper parameters), random policy, auto-reset",
-            "jax": rows,
-            "numpy_loop": numpy_row,
-            "machine": machine(),
-        },
+        out,
+        {"env": spec["description"], "jax": rows, "numpy_loop": numpy_row, "machine": machine()},
     )
-    print(f"wrote {args.out / 'env_throughput.json'}")
+    print(f"wrote {out}")
 
 
 if __name__ == "__main__":

@@ -439,3 +439,27 @@ def multinomial_equal(
         sizes = new_sizes
         level += 1
     return counts
+
+
+# --------------------------------------------------------------------------------------------
+# Plain uniforms and normals for environments whose randomness is many cheap draws per step
+
+
+def uniform(key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
+    """Uniforms on the open interval (0, 1), float32 with 24 bits, from one JAX key.
+
+    A drop-in for ``jax.random.uniform`` where a step needs dozens of draws per environment:
+    one threefry call turns the key into two seed words, then each draw is the counter-based
+    hash of this module (measured 4x cheaper than threefry per draw on the 2-core machine).
+    Draw ``c`` depends only on the key and ``c``, so results do not depend on batching.
+    """
+    words = jax.random.bits(key, (2,), jnp.uint32)
+    counter = jnp.arange(math.prod(shape), dtype=_U32).reshape(shape)
+    return _uniform(words[0], words[1], counter)
+
+
+def box_muller(u1: jax.Array, u2: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Two independent standard normals from two independent uniforms on (0, 1)."""
+    radius = jnp.sqrt(-2.0 * jnp.log(u1))
+    angle = jnp.float32(2.0 * math.pi) * u2
+    return radius * jnp.cos(angle), radius * jnp.sin(angle)
