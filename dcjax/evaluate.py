@@ -71,6 +71,11 @@ class EvalResult:
     def rate(self, flag: str) -> float:
         return float(np.mean(self.flags[flag]))
 
+    def mean_length(self, flag: str) -> float:
+        """Mean episode length over the episodes that ended with ``flag`` (nan if none did)."""
+        ended = self.flags[flag]
+        return float(np.mean(self.lengths[ended])) if np.any(ended) else float("nan")
+
     def summary(self) -> dict[str, float]:
         return {"mean": self.mean, "stderr": self.stderr, "episodes": int(len(self.scores))}
 
@@ -148,3 +153,58 @@ def evaluate(
 ) -> EvalResult:
     """Run ``num_episodes`` episodes in parallel (one jitted, vmapped program)."""
     return make_evaluator(env, params, policy, num_episodes, max_steps)(key, theta)
+
+
+@dataclasses.dataclass(frozen=True)
+class Episode:
+    """One recorded episode, trimmed to its length ``T`` (for pictures and debugging)."""
+
+    states: Any  # pytree of arrays with leading axis T + 1: the initial state, then each next
+    observations: np.ndarray  # (T + 1, *obs_shape)
+    actions: np.ndarray  # (T, *action_shape)
+    rewards: np.ndarray  # (T, *reward_shape)
+    infos: dict[str, np.ndarray]  # each (T, ...)
+
+    @property
+    def length(self) -> int:
+        return len(self.actions)
+
+    def state(self, t: int):
+        return jax.tree.map(lambda x: x[t], self.states)
+
+
+def record_episode(
+    key: jax.Array, env: Environment, params, policy: Policy, max_steps: int, theta: Any = None
+) -> Episode:
+    """Run one episode (at most ``max_steps`` steps) and return everything it went through."""
+    key_reset, key_run = jax.random.split(key)
+
+    @jax.jit
+    def run(key_reset, key_run, theta):
+        obs, state = env.reset(key_reset, params)
+
+        def step(carry, key_t):
+            obs, state, alive = carry
+            key_act, key_env = jax.random.split(key_t)
+            action = policy(key_act, obs, theta)
+            obs2, state2, reward, terminated, truncated, info = env.step(
+                key_env, state, action, params
+            )
+            out = (obs2, state2, action, reward, info, alive)
+            return (obs2, state2, alive & ~(terminated | truncated)), out
+
+        _, (obs_t, states_t, actions, rewards, infos, alive) = jax.lax.scan(
+            step, (obs, state, jnp.bool_(True)), jax.random.split(key_run, max_steps)
+        )
+        return obs, state, obs_t, states_t, actions, rewards, infos, alive
+
+    obs0, state0, obs_t, states_t, actions, rewards, infos, alive = run(key_reset, key_run, theta)
+    length = int(np.sum(np.asarray(alive)))
+    join = lambda first, rest: np.concatenate([np.asarray(first)[None], np.asarray(rest)[:length]])
+    return Episode(
+        states=jax.tree.map(join, state0, states_t),
+        observations=join(obs0, obs_t),
+        actions=np.asarray(actions)[:length],
+        rewards=np.asarray(rewards)[:length],
+        infos={k: np.asarray(v)[:length] for k, v in infos.items()},
+    )

@@ -1,0 +1,106 @@
+"""Generic wrappers of the environment protocol: k-Markov history and episode statistics.
+
+Both are environments themselves (same ``reset`` / ``step`` signatures), so they nest and
+inherit ``step_autoreset``: when an episode ends, the wrapper's own ``reset`` runs too, which is
+what refills the history and zeroes the statistics of the next episode.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from envs_jax.core import Box, Environment
+
+
+@struct.dataclass
+class HistoryState:
+    inner: Any
+    history: jax.Array  # (k, *obs_shape), oldest first
+
+
+class KMarkov(Environment):
+    """The k-Markov approximation: the observation is the last ``k`` observations, stacked.
+
+    Observation shape ``(k, *inner_shape)``, oldest first; at reset the first observation is
+    repeated ``k`` times (the convention of the released experiments and of Mnih et al.).
+    """
+
+    def __init__(self, env: Environment, k: int = 4):
+        if not isinstance(k, int) or k < 1:
+            raise ValueError(f"invalid k={k!r}: needs an int >= 1")
+        self.env = env
+        self.k = k
+
+    def default_params(self):
+        return self.env.default_params()
+
+    def reset(self, key, params):
+        obs, inner = self.env.reset(key, params)
+        history = jnp.broadcast_to(obs[None], (self.k, *obs.shape))
+        return history, HistoryState(inner=inner, history=history)
+
+    def step(self, key, state: HistoryState, action, params):
+        obs, inner, reward, terminated, truncated, info = self.env.step(
+            key, state.inner, action, params
+        )
+        history = jnp.concatenate([state.history[1:], obs[None]], axis=0)
+        return history, HistoryState(inner, history), reward, terminated, truncated, info
+
+    def observation_space(self, params) -> Box:
+        inner = self.env.observation_space(params)
+        return Box(inner.low, inner.high, (self.k, *inner.shape))
+
+    def action_space(self, params):
+        return self.env.action_space(params)
+
+
+@struct.dataclass
+class StatsState:
+    inner: Any
+    episode_return: jax.Array  # () float32, undiscounted, reward averaged over agents
+    episode_length: jax.Array  # () int32
+
+
+class EpisodeStatistics(Environment):
+    """Adds the running return and length of the episode to ``info``.
+
+    ``info["episode_return"]`` and ``info["episode_length"]`` include the current step;
+    ``info["episode_done"]`` marks the step that ends the episode, where they are the
+    finished episode's totals. Vector rewards (one per agent) are averaged, as the paper's
+    fisheries score. Works per environment, so ``vmap`` it like any environment.
+    """
+
+    def __init__(self, env: Environment):
+        self.env = env
+
+    def default_params(self):
+        return self.env.default_params()
+
+    def reset(self, key, params):
+        obs, inner = self.env.reset(key, params)
+        return obs, StatsState(inner, jnp.float32(0.0), jnp.int32(0))
+
+    def step(self, key, state: StatsState, action, params):
+        obs, inner, reward, terminated, truncated, info = self.env.step(
+            key, state.inner, action, params
+        )
+        episode_return = state.episode_return + jnp.mean(reward)
+        episode_length = state.episode_length + 1
+        info = {
+            **info,
+            "episode_return": episode_return,
+            "episode_length": episode_length,
+            "episode_done": terminated | truncated,
+        }
+        next_state = StatsState(inner, episode_return, episode_length)
+        return obs, next_state, reward, terminated, truncated, info
+
+    def observation_space(self, params):
+        return self.env.observation_space(params)
+
+    def action_space(self, params):
+        return self.env.action_space(params)
