@@ -1,0 +1,44 @@
+"""The crosswalk commands: baselines.json structure and sanity, rendered files."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from PIL import Image
+
+from experiments import crosswalk as exp
+
+
+def test_baselines_command(tmp_path):
+    exp.main(["baselines", "--episodes", "200", "--out", str(tmp_path)])
+    payload = json.loads((tmp_path / "baselines.json").read_text())
+    names = ["accel_-4", "accel_-2", "accel_0", "accel_2", "rule_based"]
+    assert [k for k in payload if k != "settings"] == names
+    for name in names:
+        for config in ("train", "eval"):
+            m = payload[name][config]
+            assert m["crash"] + m["success"] + m["timeout"] == pytest.approx(1.0)
+            assert m["episodes"] == 200
+    # Constant hard braking stops the car before the crosswalk: always a time-out.
+    assert payload["accel_-4"]["eval"]["timeout"] == 1.0
+    assert payload["accel_-4"]["eval"]["time_to_cross"] is None
+    # Full throttle from 6-8 m/s reaches x = 37 in 8 decision steps when nothing is hit.
+    assert payload["accel_2"]["train"]["time_to_cross"] == pytest.approx(4.0)
+    rule = payload["rule_based"]["eval"]
+    assert rule["crash"] < 0.05 and rule["success"] > 0.9  # it brakes for what it sees
+    assert payload["settings"]["episodes"] == 200
+
+
+def test_render_command(tmp_path):
+    exp.main(["render", "--policy", "rule_based", "--seed", "4", "--out", str(tmp_path)])
+    png = tmp_path / "episode_rule_based_eval_4.png"
+    gif = tmp_path / "episode_rule_based_eval_4.gif"
+    assert png.stat().st_size > 20_000
+    with Image.open(gif) as im:
+        assert im.n_frames > 5
+
+
+def test_render_rejects_unknown_policy(tmp_path):
+    with pytest.raises(SystemExit):
+        exp.main(["render", "--policy", "accel_3", "--out", str(tmp_path)])
