@@ -1,0 +1,97 @@
+"""Save and restore pytrees (parameters, whole training states) with their configuration.
+
+A checkpoint is one ``.npz`` file: every leaf under its tree path, plus a JSON record of the
+configuration and of each leaf's shape and dtype. Restoring checks the stored leaves against a
+template (the structure the caller expects) and says exactly what differs, so loading a network
+into the wrong architecture fails with a readable message instead of a shape error deep in jit.
+Files are written atomically (temporary file, then rename).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+_META = "__meta__"
+
+
+def _path_name(path) -> str:
+    return "/".join(str(getattr(k, "key", getattr(k, "name", getattr(k, "idx", k)))) for k in path)
+
+
+def _is_key(x) -> bool:
+    return jnp.issubdtype(getattr(x, "dtype", np.float32), jax.dtypes.prng_key)
+
+
+def _signature(leaf) -> tuple[list[int], str]:
+    """(shape, dtype) of an array, ShapeDtypeStruct or PRNG key array (dtype 'key')."""
+    if _is_key(leaf):
+        return list(leaf.shape), "key"
+    return list(np.shape(leaf)), str(np.dtype(getattr(leaf, "dtype", np.asarray(leaf).dtype)))
+
+
+def save(path: Path | str, tree: Any, config: dict | None = None) -> Path:
+    """Write ``tree`` (any pytree of arrays, PRNG keys included) and ``config`` to ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+    arrays, record = {}, []
+    for i, (p, leaf) in enumerate(leaves):
+        shape, dtype = _signature(leaf)
+        key_impl = str(jax.random.key_impl(leaf)) if _is_key(leaf) else None
+        arrays[f"leaf_{i}"] = np.asarray(jax.random.key_data(leaf) if key_impl else leaf)
+        record.append({"path": _path_name(p), "shape": shape, "dtype": dtype, "key": key_impl})
+    meta = {"config": config or {}, "leaves": record}
+    arrays[_META] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    with os.fdopen(fd, "wb") as f:
+        np.savez(f, **arrays)
+    os.replace(tmp, path)
+    return path
+
+
+def read_config(path: Path | str) -> dict:
+    """The configuration stored with a checkpoint, without loading its arrays."""
+    with np.load(Path(path)) as data:
+        return json.loads(bytes(data[_META]).decode())["config"]
+
+
+def restore(path: Path | str, template: Any) -> tuple[Any, dict]:
+    """Load a checkpoint into the structure of ``template``; returns (tree, config).
+
+    Raises a ValueError listing every leaf whose path, shape or dtype differs.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    with np.load(path) as data:
+        meta = json.loads(bytes(data[_META]).decode())
+        stored = [data[f"leaf_{i}"] for i in range(len(meta["leaves"]))]
+    expected, treedef = jax.tree_util.tree_flatten_with_path(template)
+    problems = []
+    if len(expected) != len(stored):
+        problems.append(f"{len(stored)} arrays stored, {len(expected)} expected")
+    for (p, leaf), rec in zip(expected, meta["leaves"], strict=False):
+        name = _path_name(p)
+        shape, dtype = _signature(leaf)
+        if rec["path"] != name:
+            problems.append(f"leaf {rec['path']!r} stored where {name!r} is expected")
+        elif rec["shape"] != shape or rec["dtype"] != dtype:
+            problems.append(f"{name}: stored {rec['dtype']}{rec['shape']}, expected {dtype}{shape}")
+    if problems:
+        shown = "; ".join(problems[:8]) + (
+            f"; ... ({len(problems)} in all)" if len(problems) > 8 else ""
+        )
+        raise ValueError(f"checkpoint {path} does not match the expected structure: {shown}")
+    leaves = []
+    for value, rec in zip(stored, meta["leaves"], strict=True):
+        value = jnp.asarray(value)
+        leaves.append(jax.random.wrap_key_data(value, impl=rec["key"]) if rec["key"] else value)
+    return jax.tree.unflatten(jax.tree.structure(template), leaves), meta["config"]

@@ -1,0 +1,462 @@
+"""DQN as one pure, jitted program: ``make_train(config, env, qmodel, ...) -> Trainer``.
+
+Double DQN targets, a dueling head (a property of the Q-model), prioritized replay with
+importance weights, a target network, Huber loss, gradient-norm clipping, Adam, and a linear
+epsilon schedule (shared/spec/algorithms.md). ``N = config.num_envs`` environments run in
+parallel with auto-reset; one gradient update happens every ``train_freq`` *samples*, whatever N
+is (N is a speed knob, not a hyperparameter).
+
+The run is a sequence of chunks of ``eval_every`` samples. Each chunk is a ``lax.scan`` over
+vector steps followed by a greedy evaluation of a frozen snapshot on the evaluation
+configuration, so training curves come out of the run itself. ``Trainer.train(key, hparams)``
+runs every chunk inside one jitted program; ``Trainer.init`` / ``Trainer.chunk`` are the same
+computation split for progress bars, logging and checkpoints (bit-identical results).
+
+Action values may be shaped ``(n_actions,)`` or ``(agents, n_actions)``: the greedy joint
+action is the per-agent argmax, the TD error is per agent (with the reward broadcast or per
+agent), and the loss averages over agents.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+from jax.flatten_util import ravel_pytree
+
+from dcjax import replay
+from dcjax.evaluate import rollout
+from dcjax.networks import QModel
+from envs_jax.core import Environment
+from envs_jax.wrappers import EpisodeStatistics
+
+# --------------------------------------------------------------------------------------------
+# Configuration
+
+
+@dataclasses.dataclass(frozen=True)
+class DQNConfig:
+    """Everything that fixes shapes and loop counts (static). Counts are in samples."""
+
+    total_samples: int
+    num_envs: int = 16
+    buffer_size: int = 400_000
+    batch_size: int = 32
+    train_freq: int = 4  # one update per train_freq samples
+    train_start: int = 10_000
+    target_update: int = 5_000  # copy the online network every this many samples
+    discount: float = 0.99
+    double: bool = True
+    prioritized: bool = True
+    per_alpha: float = 0.7
+    per_eps: float = 1e-3
+    per_beta: float = 0.4  # fixed importance-sampling exponent (weights / batch max)
+    max_grad_norm: float = 10.0
+    huber_delta: float = 1.0
+    eps_start: float = 1.0
+    eval_every: int = 20_000  # samples per chunk; a greedy evaluation ends each chunk
+    eval_episodes: int = 1000
+    eval_max_steps: int = 100
+
+    def __post_init__(self):
+        validate_config(self)
+
+    @property
+    def num_chunks(self) -> int:
+        return self.total_samples // self.eval_every
+
+    @property
+    def steps_per_chunk(self) -> int:
+        return self.eval_every // self.num_envs
+
+    @property
+    def updates_per_step(self) -> int:
+        """Gradient updates per vector step (when N >= train_freq)."""
+        return max(1, self.num_envs // self.train_freq)
+
+    @property
+    def update_period(self) -> int:
+        """Vector steps between updates (when N < train_freq)."""
+        return max(1, self.train_freq // self.num_envs)
+
+
+def _positive_int(cfg, name):
+    value = getattr(cfg, name)
+    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise ValueError(f"invalid {name}={value!r}: needs an int >= 1")
+
+
+def validate_config(c: DQNConfig) -> None:
+    """Raise a ValueError naming the field; called at construction, before any compilation."""
+    for name in (
+        "total_samples",
+        "num_envs",
+        "buffer_size",
+        "batch_size",
+        "train_freq",
+        "target_update",
+        "eval_every",
+        "eval_episodes",
+        "eval_max_steps",
+    ):
+        _positive_int(c, name)
+    if not isinstance(c.train_start, int) or c.train_start < 0:
+        raise ValueError(f"invalid train_start={c.train_start!r}: needs an int >= 0")
+    if c.num_envs % c.train_freq and c.train_freq % c.num_envs:
+        raise ValueError(
+            f"invalid num_envs={c.num_envs}: one of num_envs and train_freq={c.train_freq} must "
+            "divide the other, to keep one update per train_freq samples"
+        )
+    if c.eval_every % c.num_envs:
+        raise ValueError(
+            f"invalid eval_every={c.eval_every}: must be a multiple of num_envs={c.num_envs}"
+        )
+    if c.steps_per_chunk % c.update_period:
+        raise ValueError(
+            f"invalid eval_every={c.eval_every}: must be a multiple of train_freq={c.train_freq}"
+        )
+    if c.total_samples % c.eval_every:
+        raise ValueError(
+            f"invalid total_samples={c.total_samples}: must be a multiple of "
+            f"eval_every={c.eval_every}"
+        )
+    if c.num_envs > c.buffer_size:
+        raise ValueError(f"invalid buffer_size={c.buffer_size}: below num_envs={c.num_envs}")
+    if not 0 < c.discount <= 1:
+        raise ValueError(f"invalid discount={c.discount}: must lie in (0, 1]")
+    for name in ("per_alpha", "per_beta", "eps_start"):
+        if not 0 <= getattr(c, name) <= 1:
+            raise ValueError(f"invalid {name}={getattr(c, name)}: must lie in [0, 1]")
+    for name in ("per_eps", "max_grad_norm", "huber_delta"):
+        if not getattr(c, name) > 0:
+            raise ValueError(f"invalid {name}={getattr(c, name)}: must be positive")
+
+
+@struct.dataclass
+class HParams:
+    """Hyperparameters that change no shape: vmappable (``dcjax.sweep``)."""
+
+    lr: float = 1e-4
+    exploration_fraction: float = 0.5  # fraction of the run over which epsilon decays linearly
+    eps_end: float = 0.01
+    q: Any = None  # the Q-model's own hyperparameters (e.g. the correction weight)
+
+    def check(self) -> None:
+        """Raise a ValueError naming the field (concrete values only)."""
+        for name, lo, hi in (
+            ("lr", 0.0, None),
+            ("exploration_fraction", 0.0, 1.0),
+            ("eps_end", 0.0, 1.0),
+        ):
+            value = jnp.asarray(getattr(self, name))
+            if isinstance(value, jax.core.Tracer):
+                continue
+            bad = (value < lo) | (value > hi) if hi is not None else value <= lo
+            if bool(jnp.any(bad)):
+                bound = f"[{lo}, {hi}]" if hi is not None else "> 0"
+                raise ValueError(f"invalid {name}={getattr(self, name)}: must be {bound}")
+
+
+# --------------------------------------------------------------------------------------------
+# The pieces, written for one example or one batch
+
+
+def epsilon(samples: jax.Array, config: DQNConfig, hp: HParams) -> jax.Array:
+    """Linear decay from eps_start to eps_end over exploration_fraction of the run."""
+    decay = jnp.maximum(hp.exploration_fraction * config.total_samples, 1.0)
+    frac = jnp.clip(samples / decay, 0.0, 1.0)
+    return config.eps_start + frac * (hp.eps_end - config.eps_start)
+
+
+def _expand_like(x: jax.Array, like: jax.Array) -> jax.Array:
+    """Append singleton axes so a per-example value broadcasts against per-agent values."""
+    return x.reshape(x.shape + (1,) * (like.ndim - x.ndim))
+
+
+def select(q: jax.Array, action: jax.Array) -> jax.Array:
+    """Q(s, a): ``q`` (..., n_actions), ``action`` (...) -> (...)."""
+    return jnp.take_along_axis(q, action[..., None].astype(jnp.int32), axis=-1)[..., 0]
+
+
+def td_target(
+    reward, terminated, q_next_online, q_next_target, discount: float, double: bool
+) -> jax.Array:
+    """``r + gamma (1 - terminated) Q_target(s', a*)``, a* = argmax of the online (double DQN)
+    or target network. Shapes: q_next_* (B, *agents, A); reward (B,) or (B, *agents)."""
+    chooser = q_next_online if double else q_next_target
+    best = jnp.argmax(chooser, axis=-1)
+    q_next = select(q_next_target, best)
+    reward = _expand_like(reward, q_next)
+    alive = _expand_like(1.0 - terminated.astype(jnp.float32), q_next)
+    return reward + discount * alive * q_next
+
+
+def huber(x: jax.Array, delta: float) -> jax.Array:
+    return optax.huber_loss(x, delta=delta)
+
+
+@struct.dataclass
+class TrainState:
+    params: Any
+    target_params: Any
+    opt_state: Any
+    buffer: replay.Buffer
+    env_state: Any
+    obs: jax.Array
+    key: jax.Array
+    samples: jax.Array  # () int32, environment samples so far
+    updates: jax.Array  # () int32, gradient updates so far
+    chunk: jax.Array  # () int32, chunks completed
+
+
+@dataclasses.dataclass(frozen=True)
+class Trainer:
+    """The compiled-once pieces of one training run (see module docstring)."""
+
+    config: DQNConfig
+    init: Any  # (key, hparams) -> TrainState
+    chunk: Any  # (state, hparams) -> (state, metrics)
+    train: Any  # (key, hparams) -> (state, metrics stacked over chunks)
+    greedy: Any  # (params, obs, hyper) -> action
+
+
+def make_train(
+    config: DQNConfig,
+    env: Environment,
+    qmodel: QModel,
+    env_params: Any,
+    eval_params: Any = None,
+) -> Trainer:
+    """Build the training program for ``qmodel`` on ``env`` (train / evaluation parameters)."""
+    eval_params = env_params if eval_params is None else eval_params
+    stats_env = EpisodeStatistics(env)
+    n = config.num_envs
+    space = env.action_space(env_params)
+    action_shape = getattr(space, "num_agents", None)
+    action_shape = () if action_shape is None else (action_shape,)
+
+    # The learner keeps the trainable parameters as one flat vector: Adam, clipping, target
+    # copies and masking then run as a few wide operations instead of one per layer array
+    # (measured: that per-array overhead dominated small networks on the CPU).
+    shapes = jax.eval_shape(qmodel.init, jax.random.key(0))
+    _, unravel = ravel_pytree(jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes))
+
+    def apply_flat(flat, obs, hyper):
+        return qmodel.apply(unravel(flat), obs, hyper)
+
+    def q_batch(flat, obs, hyper):
+        return jax.vmap(apply_flat, in_axes=(None, 0, None))(flat, obs, hyper)
+
+    def greedy(flat, obs, hyper):
+        return jnp.argmax(apply_flat(flat, obs, hyper), axis=-1).astype(jnp.int32)
+
+    def optimizer(hp: HParams):
+        return optax.chain(
+            optax.clip_by_global_norm(config.max_grad_norm),
+            optax.inject_hyperparams(optax.adam)(learning_rate=hp.lr),
+        )
+
+    # -- initialisation ----------------------------------------------------------------------
+    def init(key, hp: HParams) -> TrainState:
+        key, k_params, k_env = jax.random.split(key, 3)
+        params, _ = ravel_pytree(qmodel.init(k_params))
+        obs, env_state = jax.vmap(stats_env.reset, in_axes=(0, None))(
+            jax.random.split(k_env, n), env_params
+        )
+        example = {
+            "obs": obs[0],
+            "action": jnp.zeros(action_shape, jnp.int32),
+            "reward": jnp.zeros(_reward_example(env, env_params).shape, jnp.float32),
+            "next_obs": obs[0],
+            "terminated": jnp.float32(0.0),
+        }
+        return TrainState(
+            params=params,
+            target_params=params,
+            opt_state=optimizer(hp).init(params),
+            buffer=replay.init(example, config.buffer_size),
+            env_state=env_state,
+            obs=obs,
+            key=key,
+            samples=jnp.int32(0),
+            updates=jnp.int32(0),
+            chunk=jnp.int32(0),
+        )
+
+    # -- one gradient update -----------------------------------------------------------------
+    def loss_fn(params, target_params, batch, weights, hyper):
+        b = batch["obs"].shape[0]
+        if config.double:  # one pass of the online network over s and s'
+            both = q_batch(params, jnp.concatenate([batch["obs"], batch["next_obs"]]), hyper)
+            q, q_next_online = both[:b], jax.lax.stop_gradient(both[b:])
+        else:
+            q, q_next_online = q_batch(params, batch["obs"], hyper), None
+        q_sa = select(q, batch["action"])
+        q_next_target = q_batch(target_params, batch["next_obs"], hyper)
+        target = td_target(
+            batch["reward"],
+            batch["terminated"],
+            q_next_online,
+            q_next_target,
+            config.discount,
+            config.double,
+        )
+        td = q_sa - jax.lax.stop_gradient(target)
+        per_example = jnp.mean(huber(td, config.huber_delta).reshape(td.shape[0], -1), axis=1)
+        return jnp.mean(weights * per_example), td
+
+    def update(state: TrainState, hp: HParams, key, active):
+        """One gradient step; where ``active`` is False nothing changes.
+
+        Masking instead of ``lax.cond``: a conditional over the state would copy the replay
+        buffer; here only the parameters, the optimizer state and the 32 touched priorities
+        are selected.
+        """
+        buffer = state.buffer
+        if config.prioritized:
+            index, batch, weights = replay.sample_prioritized(
+                buffer, key, config.batch_size, config.per_beta
+            )
+        else:
+            index, batch = replay.sample_uniform(buffer, key, config.batch_size)
+            weights = jnp.ones((config.batch_size,), jnp.float32)
+        (loss, td), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            state.params, state.target_params, batch, weights, hp.q
+        )
+        updates, opt_state = optimizer(hp).update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        td_abs = jnp.mean(jnp.abs(td).reshape(td.shape[0], -1), axis=1)
+        if config.prioritized:
+            buffer = replay.update_priorities(
+                buffer, index, td_abs, config.per_alpha, config.per_eps, active
+            )
+        keep = lambda new, old: jnp.where(active, new, old)
+        state = state.replace(
+            params=jax.tree.map(keep, params, state.params),
+            opt_state=jax.tree.map(keep, opt_state, state.opt_state),
+            buffer=buffer,
+            updates=state.updates + active.astype(jnp.int32),
+        )
+        return state, (jnp.where(active, loss, 0.0), jnp.where(active, jnp.mean(td_abs), 0.0))
+
+    # -- one vector step: act, store, learn --------------------------------------------------
+    def vector_step(carry, step_index):
+        state, hp, sums = carry
+        key, k_act, k_rand, k_explore, k_env, k_learn = jax.random.split(state.key, 6)
+        eps = epsilon(state.samples, config, hp)
+        q = q_batch(state.params, state.obs, hp.q)
+        greedy_action = jnp.argmax(q, axis=-1).astype(jnp.int32)
+        random_action = jax.random.randint(k_rand, greedy_action.shape, 0, q.shape[-1])
+        explore = jax.random.uniform(k_explore, (n,)) < eps  # joint: all agents at once
+        action = jnp.where(_expand_like(explore, greedy_action), random_action, greedy_action)
+        obs, env_state, reward, terminated, truncated, info = jax.vmap(
+            stats_env.step_autoreset, in_axes=(0, 0, 0, None)
+        )(jax.random.split(k_env, n), state.env_state, action, env_params)
+        transitions = {
+            "obs": state.obs,
+            "action": action,
+            "reward": reward.astype(jnp.float32),
+            "next_obs": info["final_obs"],  # the true next observation, even at a reset
+            "terminated": terminated.astype(jnp.float32),  # truncations are bootstrapped
+        }
+        buffer = replay.add(
+            state.buffer, transitions, config.per_alpha if config.prioritized else 1.0
+        )
+        samples = state.samples + n
+        state = state.replace(buffer=buffer, env_state=env_state, obs=obs, key=key, samples=samples)
+
+        due = (samples >= config.train_start) & ((step_index + 1) % config.update_period == 0)
+
+        loss_sum = td_sum = jnp.float32(0.0)
+        for i in range(config.updates_per_step):
+            state, (loss, td) = update(state, hp, jax.random.fold_in(k_learn, i), due)
+            loss_sum, td_sum = loss_sum + loss, td_sum + td
+        copy = (samples // config.target_update) > (state.samples - n) // config.target_update
+        target = jax.tree.map(
+            lambda new, old: jnp.where(copy, new, old), state.params, state.target_params
+        )
+        state = state.replace(target_params=target)
+        done = info["episode_done"]
+        sums = {
+            "loss": sums["loss"] + loss_sum,
+            "td_abs": sums["td_abs"] + td_sum,
+            "updates": sums["updates"] + jnp.where(due, config.updates_per_step, 0),
+            "episodes": sums["episodes"] + jnp.sum(done),
+            "return": sums["return"] + jnp.sum(jnp.where(done, info["episode_return"], 0.0)),
+        }
+        return (state, hp, sums), None
+
+    # -- greedy evaluation of a frozen snapshot ----------------------------------------------
+    def greedy_policy(key, obs, theta):
+        params, hyper = theta
+        return greedy(params, obs, hyper)
+
+    run_episode = rollout(env, eval_params, greedy_policy, config.eval_max_steps)
+
+    def evaluate(key, params, hyper) -> dict:
+        keys = jax.random.split(key, config.eval_episodes)
+        scores, lengths, flags = jax.vmap(run_episode, in_axes=(0, None))(keys, (params, hyper))
+        out = {
+            "score": jnp.mean(scores),
+            "score_stderr": jnp.std(scores, ddof=1) / jnp.sqrt(config.eval_episodes),
+            "length": jnp.mean(lengths),
+        }
+        for name, flag in flags.items():
+            out[f"rate_{name}"] = jnp.mean(flag)
+            count = jnp.sum(flag)
+            # Mean episode length among episodes that ended with this flag (nan if none).
+            out[f"length_{name}"] = jnp.where(
+                count > 0, jnp.sum(jnp.where(flag, lengths, 0)) / jnp.maximum(count, 1), jnp.nan
+            )
+        return out
+
+    # -- a chunk: eval_every samples, then an evaluation -------------------------------------
+    def chunk(state: TrainState, hp: HParams):
+        zero = jnp.float32(0.0)
+        sums = {
+            "loss": zero,
+            "td_abs": zero,
+            "updates": jnp.int32(0),
+            "episodes": jnp.int32(0),
+            "return": zero,
+        }
+        (state, _, sums), _ = jax.lax.scan(
+            vector_step, (state, hp, sums), jnp.arange(config.steps_per_chunk)
+        )
+        key, k_eval = jax.random.split(state.key)
+        state = state.replace(key=key, chunk=state.chunk + 1)
+        updates = jnp.maximum(sums["updates"], 1)
+        metrics = {
+            "samples": state.samples,
+            "epsilon": epsilon(state.samples, config, hp),
+            "loss": sums["loss"] / updates,
+            "td_abs": sums["td_abs"] / updates,
+            "updates": sums["updates"],
+            "train_episodes": sums["episodes"],
+            "train_return": sums["return"] / jnp.maximum(sums["episodes"], 1),
+            **{f"eval_{k}": v for k, v in evaluate(k_eval, state.params, hp.q).items()},
+        }
+        return state, metrics
+
+    def train(key, hp: HParams):
+        state = init(key, hp)
+        return jax.lax.scan(lambda s, _: chunk(s, hp), state, None, length=config.num_chunks)
+
+    return Trainer(config=config, init=init, chunk=chunk, train=train, greedy=greedy)
+
+
+def _reward_example(env: Environment, params) -> jax.Array:
+    """The shape of one step's reward, without running anything."""
+    key = jax.random.key(0)
+
+    def one_step():
+        obs, state = env.reset(key, params)
+        space = env.action_space(params)
+        shape = (space.num_agents,) if hasattr(space, "num_agents") else ()
+        return env.step(key, state, jnp.zeros(shape, jnp.int32), params)[2]
+
+    return jax.eval_shape(one_step)

@@ -1,0 +1,89 @@
+"""Networks: the MLP torso, the dueling head, and the Q-model abstraction every method shares.
+
+A :class:`QModel` is trainable parameters plus a pure function of one (unbatched) observation::
+
+    params = qmodel.init(key)
+    q = qmodel.apply(params, obs, hyper)    # (*action_shape, n_actions)
+
+``hyper`` is the Q-model's own sweepable hyperparameters (the correction weight ``w`` of a
+deep correction), or ``None``. Frozen parts (a low-fidelity Q, a table, a controller) are
+closures of ``apply``: they are not in ``params``, so they get neither gradients nor optimizer
+state. The learner never asks which method a Q-model implements.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+
+@dataclasses.dataclass(frozen=True)
+class QModel:
+    """``init(key) -> params``; ``apply(params, obs, hyper) -> q (*action_shape, n_actions)``."""
+
+    init: Callable[[jax.Array], Any]
+    apply: Callable[[Any, jax.Array, Any], jax.Array]
+    hyper: Any = None  # default value of ``hyper`` (a pytree of floats, or None)
+
+
+class MLP(nn.Module):
+    """ReLU layers; ``features`` are the hidden sizes."""
+
+    features: Sequence[int]
+
+    @nn.compact
+    def __call__(self, x):
+        for width in self.features:
+            x = nn.relu(nn.Dense(width)(x))
+        return x
+
+
+class QNetwork(nn.Module):
+    """MLP torso then a plain or dueling head: ``(..., obs...) -> (..., *heads, n_actions)``.
+
+    Dueling (Wang et al. 2016): ``Q = V + A - mean_a A``. ``heads`` = () for one Q-vector, or
+    e.g. (n_agents,) for one output block per agent from the same torso.
+    """
+
+    hidden: Sequence[int]
+    n_actions: int
+    dueling: bool = True
+    heads: tuple[int, ...] = ()
+
+    @nn.compact
+    def __call__(self, obs):
+        x = obs.reshape(-1) if obs.ndim > 1 else obs  # flatten one observation (e.g. k x d)
+        x = MLP(self.hidden)(x)
+        n_heads = 1
+        for h in self.heads:
+            n_heads *= h
+        advantage = nn.Dense(n_heads * self.n_actions)(x).reshape(*self.heads, self.n_actions)
+        if not self.dueling:
+            return advantage
+        value = nn.Dense(n_heads)(x).reshape(*self.heads, 1)
+        return dueling(value, advantage)
+
+
+def dueling(value: jax.Array, advantage: jax.Array) -> jax.Array:
+    """``V + A - mean(A)`` over the last axis (the identifiable dueling aggregation)."""
+    return value + advantage - jnp.mean(advantage, axis=-1, keepdims=True)
+
+
+def mlp_qmodel(
+    obs_example: jax.Array,
+    n_actions: int,
+    hidden: Sequence[int],
+    dueling: bool = True,
+    heads: tuple[int, ...] = (),
+) -> QModel:
+    """Plain DQN's Q-model: a (dueling) MLP on the whole observation."""
+    net = QNetwork(tuple(hidden), n_actions, dueling, tuple(heads))
+    return QModel(
+        init=lambda key: net.init(key, obs_example),
+        apply=lambda params, obs, hyper=None: net.apply(params, obs),
+    )

@@ -1,0 +1,245 @@
+"""Many training runs as one program: over seeds and hyperparameters, sharded over devices.
+
+Every run gets its own key (so its own initialisation, exploration and environment noise) and
+its own :class:`~dcjax.dqn.HParams` (learning rate, exploration schedule, the Q-model's own
+hyperparameters): anything that changes no shape. The leading "runs" axis is sharded over all
+local devices with ``jax.sharding`` when it divides evenly, so the same code spreads a sweep
+over several GPUs (or several hosts after ``jax.distributed.initialize()``).
+
+:func:`run` drives the chunks of the training scan from Python, for a progress bar, a CSV of
+the metrics after every chunk, and checkpoints from which an interrupted sweep resumes to the
+same result as an uninterrupted one. :func:`train` is the whole sweep as one jitted program.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import itertools
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from tqdm.auto import tqdm
+
+from dcjax import checkpoint
+from dcjax.dqn import HParams, Trainer
+
+
+def stack(runs: list[HParams]) -> HParams:
+    """One HParams with a leading runs axis from a list (all with the same structure)."""
+    if not runs:
+        raise ValueError("need at least one HParams")
+    for hp in runs:
+        hp.check()
+    return jax.tree.map(lambda *x: jnp.stack([jnp.asarray(v, jnp.float32) for v in x]), *runs)
+
+
+def grid(base: HParams, seeds: int, **axes: list) -> tuple[list[int], HParams, list[dict]]:
+    """The cartesian product of ``axes`` (HParams fields) times ``seeds`` seeds.
+
+    Returns (seed per run, stacked HParams, the settings of each run).
+    """
+    names = list(axes)
+    for name in names:
+        if name not in {f.name for f in dataclasses.fields(HParams)}:
+            raise ValueError(f"unknown hyperparameter {name!r}")
+    runs, seeds_out, settings = [], [], []
+    for values in itertools.product(*(axes[n] for n in names)):
+        for seed in range(seeds):
+            runs.append(base.replace(**dict(zip(names, values, strict=True))))
+            seeds_out.append(seed)
+            settings.append({**dict(zip(names, values, strict=True)), "seed": seed})
+    return seeds_out, stack(runs), settings
+
+
+def run_keys(seeds: list[int], base_seed: int = 0) -> jax.Array:
+    """One independent key per run: ``fold_in(key(base_seed), seed)``.
+
+    A run's key depends only on its own seed, so a run gives the same result alone or inside
+    any sweep.
+    """
+    root = jax.random.key(base_seed)
+    return jnp.stack([jax.random.fold_in(root, s) for s in seeds])
+
+
+MODES = ("map", "vmap")
+
+
+def _mesh(num_runs: int) -> Mesh | None:
+    devices = jax.devices()
+    if len(devices) < 2 or num_runs % len(devices):
+        return None
+    return Mesh(np.asarray(devices), ("runs",))
+
+
+def _place(tree, mesh: Mesh | None):
+    if mesh is None:
+        return tree
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec("runs")))
+
+
+def program(fn, num_runs: int, mode: str = "map", donate: bool = False):
+    """Jit ``fn`` (a function of per-run arguments) over a leading runs axis.
+
+    ``mode="map"`` runs the runs of a device one after the other inside the program: each run
+    executes exactly the single-run computation, so its result is bit-identical alone or in
+    any sweep. ``mode="vmap"`` vectorises them (faster on wide hardware), but XLA's
+    vectorised kernels depend on the batch width, so results agree only up to float rounding
+    (measured: 1e-7 after one chunk, growing through training). With several devices the runs
+    axis is split across them (``shard_map``).
+    """
+    if mode not in MODES:
+        raise ValueError(f"invalid mode={mode!r}: one of {MODES}")
+    if mode == "map":
+        per_device = lambda *args: jax.lax.map(lambda a: fn(*a), args)
+    else:
+        per_device = jax.vmap(fn)
+    mesh = _mesh(num_runs)
+    if mesh is not None:
+        spec = PartitionSpec("runs")
+        per_device = jax.shard_map(
+            per_device, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False
+        )
+    return jax.jit(per_device, donate_argnums=0 if donate else ()), mesh
+
+
+@dataclasses.dataclass
+class SweepResult:
+    state: Any  # the final TrainState of every run (leading runs axis)
+    metrics: dict[str, np.ndarray]  # each (runs, chunks)
+    wall_time_s: float
+    resumed_from_chunk: int = 0
+
+    def final(self, name: str) -> np.ndarray:
+        return self.metrics[name][:, -1]
+
+
+def train(
+    trainer: Trainer, keys: jax.Array, hparams: HParams, mode: str = "map"
+) -> tuple[Any, dict]:
+    """The whole sweep in one jitted program (no progress, no checkpoints)."""
+    fn, mesh = program(trainer.train, keys.shape[0], mode)
+    state, metrics = fn(_place(keys, mesh), _place(hparams, mesh))
+    return state, {k: np.asarray(v) for k, v in metrics.items()}
+
+
+def _write_csv(path: Path, metrics: dict, settings: list[dict]) -> None:
+    names = sorted(metrics)
+    runs, chunks = metrics[names[0]].shape
+    setting_names = sorted({k for s in settings for k in s})
+    buf = io.StringIO()
+    writer = csv.writer(buf)
+    writer.writerow(["run", *setting_names, "chunk", *names])
+    for r in range(runs):
+        for c in range(chunks):
+            writer.writerow(
+                [
+                    r,
+                    *(settings[r].get(k, "") for k in setting_names),
+                    c,
+                    *(f"{float(metrics[n][r, c]):.6g}" for n in names),
+                ]
+            )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        f.write(buf.getvalue())
+    os.replace(tmp, path)
+
+
+def _tensorboard(log_dir: Path | None):
+    if log_dir is None:
+        return None
+    try:  # optional: only when the user has tensorboardX installed
+        from tensorboardX import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(str(log_dir))
+
+
+def run(
+    trainer: Trainer,
+    keys: jax.Array,
+    hparams: HParams,
+    *,
+    settings: list[dict] | None = None,
+    csv_path: Path | None = None,
+    checkpoint_path: Path | None = None,
+    checkpoint_every: int = 1,
+    stop_after: int | None = None,
+    progress: bool = True,
+    desc: str = "training",
+    mode: str = "map",
+) -> SweepResult:
+    """Train every run chunk by chunk; resume from ``checkpoint_path`` if it exists.
+
+    ``stop_after``: return after this many chunks in total (for tests of interruption).
+    Results are bit-identical to :func:`train` and to an uninterrupted run.
+    """
+    num_runs = keys.shape[0]
+    settings = settings or [{} for _ in range(num_runs)]
+    if len(settings) != num_runs:
+        raise ValueError(f"{len(settings)} settings for {num_runs} runs")
+    hparams.check()
+    init, mesh = program(trainer.init, num_runs, mode)
+    # Donating the state lets XLA update the replay buffers in place between chunks.
+    chunk, _ = program(trainer.chunk, num_runs, mode, donate=True)
+    hparams = _place(hparams, mesh)
+    total = trainer.config.num_chunks
+    t0 = time.perf_counter()
+
+    template = jax.eval_shape(init, keys, hparams)
+    history: dict[str, list] = {}
+    start = 0
+    if checkpoint_path is not None and Path(checkpoint_path).exists():
+        state, meta = checkpoint.restore(checkpoint_path, template)
+        start = int(meta["chunk"])
+        history = {k: [np.asarray(c) for c in v] for k, v in meta["metrics"].items()}
+        state = _place(state, mesh)
+    else:
+        state = init(_place(keys, mesh), hparams)
+    resumed = start
+    writer = _tensorboard(Path(csv_path).with_suffix("") if csv_path else None)
+    end = total if stop_after is None else min(total, stop_after)
+    bar = tqdm(total=total, initial=start, desc=desc, unit="chunk", disable=not progress)
+    for c in range(start, end):
+        state, metrics = chunk(state, hparams)
+        for k, v in metrics.items():
+            history.setdefault(k, []).append(np.asarray(v))
+        if progress:
+            bar.update(1)
+            shown = {
+                k: float(np.mean(history[k][-1])) for k in ("eval_score", "loss") if k in history
+            }
+            bar.set_postfix({k: f"{v:.3g}" for k, v in shown.items()})
+        stacked = {k: np.stack(v, axis=1) for k, v in history.items()}
+        if csv_path is not None:
+            _write_csv(Path(csv_path), stacked, settings)
+        if writer is not None:
+            for k, v in metrics.items():
+                writer.add_scalar(k, float(np.mean(v)), int(np.mean(metrics["samples"])))
+        if checkpoint_path is not None and ((c + 1) % checkpoint_every == 0 or c + 1 == end):
+            checkpoint.save(
+                checkpoint_path,
+                state,
+                {
+                    "chunk": c + 1,
+                    "metrics": {k: [v.tolist() for v in vs] for k, vs in history.items()},
+                },
+            )
+    bar.close()
+    stacked = {k: np.stack(v, axis=1) for k, v in history.items()} if history else {}
+    return SweepResult(
+        state=state,
+        metrics=stacked,
+        wall_time_s=time.perf_counter() - t0,
+        resumed_from_chunk=resumed,
+    )

@@ -1,0 +1,311 @@
+"""The DQN learner: hand-computed targets and heads, a known-answer MDP, configuration errors,
+determinism, sweeps (seeds, devices), chunked runs, checkpoints and resumption."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+
+from dcjax import checkpoint, dqn, sweep
+from dcjax.networks import QModel, QNetwork, dueling, mlp_qmodel
+from envs_jax.core import Box, Discrete, Environment
+
+# --------------------------------------------------------------------------------------------
+# A small MDP whose optimal Q is computed exactly
+
+N_STATES, N_ACTIONS, GAMMA = 4, 2, 0.8
+_rng = np.random.default_rng(0)
+P = _rng.dirichlet(np.ones(N_STATES) * 0.7, size=(N_STATES, N_ACTIONS))  # (s, a, s')
+R = _rng.uniform(0.0, 1.0, size=(N_STATES, N_ACTIONS))
+
+
+def optimal_q() -> np.ndarray:
+    q = np.zeros((N_STATES, N_ACTIONS))
+    for _ in range(2000):
+        q = R + GAMMA * P @ q.max(axis=1)
+    return q
+
+
+@struct.dataclass
+class ChainParams:
+    horizon: int = 30
+
+
+class TabularMDP(Environment):
+    """One-hot observations; episodes are cut at ``horizon`` (a truncation, bootstrapped)."""
+
+    def reset(self, key, params):
+        s = jax.random.randint(key, (), 0, N_STATES)
+        return jax.nn.one_hot(s, N_STATES), (s, jnp.int32(0))
+
+    def step(self, key, state, action, params):
+        s, t = state
+        s2 = jax.random.choice(key, N_STATES, p=jnp.asarray(P, jnp.float32)[s, action])
+        reward = jnp.asarray(R, jnp.float32)[s, action]
+        t = t + 1
+        truncated = t >= params.horizon
+        info = {"timeout": truncated}
+        return jax.nn.one_hot(s2, N_STATES), (s2, t), reward, jnp.bool_(False), truncated, info
+
+    def observation_space(self, params):
+        return Box(0.0, 1.0, (N_STATES,))
+
+    def action_space(self, params):
+        return Discrete(N_ACTIONS)
+
+
+def table_qmodel() -> QModel:
+    """A Q-table: a linear layer on one-hot states, no bias, no hidden layer."""
+    init = lambda key: {"table": jnp.zeros((N_STATES, N_ACTIONS))}
+    return QModel(init=init, apply=lambda params, obs, hyper=None: obs @ params["table"])
+
+
+def small_config(**kw) -> dqn.DQNConfig:
+    base = dict(
+        total_samples=4000,
+        num_envs=8,
+        buffer_size=2000,
+        batch_size=32,
+        train_freq=4,
+        train_start=200,
+        target_update=200,
+        discount=GAMMA,
+        eval_every=2000,
+        eval_episodes=16,
+        eval_max_steps=30,
+    )
+    return dqn.DQNConfig(**{**base, **kw})
+
+
+# --------------------------------------------------------------------------------------------
+# Hand-computed pieces
+
+
+def test_double_dqn_target_by_hand():
+    online = jnp.array([[3.0, 1.0]])  # online argmax: action 0
+    target = jnp.array([[10.0, 20.0]])
+    r, done = jnp.array([1.0]), jnp.array([0.0])
+    assert float(dqn.td_target(r, done, online, target, 0.5, double=True)[0]) == 6.0
+    assert float(dqn.td_target(r, done, online, target, 0.5, double=False)[0]) == 11.0
+    assert float(dqn.td_target(r, jnp.array([1.0]), online, target, 0.5, True)[0]) == 1.0
+    # Per-agent values (batch 1, 2 agents, 2 actions): a shared reward broadcasts, a per-agent
+    # reward applies to its agent.
+    online2 = jnp.array([[[3.0, 1.0], [0.0, 5.0]]])
+    target2 = jnp.array([[[10.0, 20.0], [30.0, 40.0]]])
+    shared = dqn.td_target(jnp.array([1.0]), done, online2, target2, 0.5, True)
+    np.testing.assert_allclose(np.asarray(shared), [[6.0, 21.0]])
+    own = dqn.td_target(jnp.array([[1.0, 2.0]]), done, online2, target2, 0.5, True)
+    np.testing.assert_allclose(np.asarray(own), [[6.0, 22.0]])
+
+
+def test_dueling_aggregation_by_hand():
+    q = dueling(jnp.array([2.0]), jnp.array([1.0, 2.0, 6.0]))
+    np.testing.assert_allclose(np.asarray(q), [0.0, 1.0, 5.0])  # 2 + A - mean(A) = 2 + A - 3
+    net = QNetwork(hidden=(8,), n_actions=3, dueling=True)
+    params = net.init(jax.random.key(0), jnp.ones(5))
+    out = net.apply(params, jnp.ones(5))
+    x = jax.nn.relu(
+        jnp.ones(5) @ params["params"]["MLP_0"]["Dense_0"]["kernel"]
+        + params["params"]["MLP_0"]["Dense_0"]["bias"]
+    )
+    value = x @ params["params"]["Dense_1"]["kernel"] + params["params"]["Dense_1"]["bias"]
+    assert float(jnp.mean(out)) == pytest.approx(float(value[0]), abs=1e-6)
+    heads = QNetwork(hidden=(8,), n_actions=4, heads=(3,)).init(jax.random.key(0), jnp.ones(5))
+    assert QNetwork(hidden=(8,), n_actions=4, heads=(3,)).apply(heads, jnp.ones(5)).shape == (3, 4)
+
+
+def test_select_and_epsilon_schedule():
+    q = jnp.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
+    np.testing.assert_array_equal(np.asarray(dqn.select(q, jnp.array([2, 0]))), [3.0, 4.0])
+    cfg = small_config(total_samples=10_000, eval_every=2000)
+    hp = dqn.HParams(exploration_fraction=0.5, eps_end=0.1)
+    eps = [float(dqn.epsilon(jnp.float32(s), cfg, hp)) for s in (0, 2500, 5000, 9000)]
+    np.testing.assert_allclose(eps, [1.0, 0.55, 0.1, 0.1], rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "overrides, field",
+    [
+        (dict(total_samples=0), "total_samples"),
+        (dict(num_envs=6), "num_envs"),  # neither divides train_freq = 4
+        (dict(eval_every=2004), "eval_every"),
+        (dict(total_samples=5000), "total_samples"),
+        (dict(discount=1.5), "discount"),
+        (dict(per_alpha=-0.1), "per_alpha"),
+        (dict(buffer_size=4), "buffer_size"),
+        (dict(batch_size=0), "batch_size"),
+    ],
+)
+def test_invalid_config_is_refused_before_compilation(overrides, field):
+    with pytest.raises(ValueError, match=f"invalid {field}="):
+        small_config(**overrides)
+
+
+def test_invalid_hparams_are_refused():
+    with pytest.raises(ValueError, match="exploration_fraction"):
+        sweep.stack([dqn.HParams(exploration_fraction=1.5)])
+    with pytest.raises(ValueError, match="lr"):
+        sweep.stack([dqn.HParams(lr=0.0)])
+
+
+# --------------------------------------------------------------------------------------------
+# Known answer: DQN finds Q* of the small MDP
+
+
+@pytest.mark.parametrize("prioritized", [False, True])
+def test_dqn_converges_to_the_optimal_q_of_a_small_mdp(prioritized):
+    env, params = TabularMDP(), ChainParams()
+    cfg = small_config(
+        total_samples=24_000,
+        eval_every=12_000,
+        prioritized=prioritized,
+        target_update=400,
+        double=True,
+    )
+    trainer = dqn.make_train(cfg, env, table_qmodel(), params)
+    # Uniformly random behaviour (epsilon 1 throughout): Q-learning is off-policy.
+    hp = dqn.HParams(lr=3e-2, exploration_fraction=0.0, eps_end=1.0)
+    state, metrics = jax.jit(trainer.train)(jax.random.key(0), hp)
+    table = np.asarray(state.params).reshape(N_STATES, N_ACTIONS)
+    q_star = optimal_q()
+    # Q* ranges over about 2.5 to 3.9 here; Adam at a constant step leaves a small jitter.
+    np.testing.assert_allclose(table, q_star, atol=0.15)
+    np.testing.assert_array_equal(table.argmax(1), q_star.argmax(1))
+    assert np.asarray(metrics["updates"]).sum() == (24_000 - 200) // 4 + 2  # warm-up excluded
+
+
+def test_update_to_sample_ratio_does_not_depend_on_num_envs():
+    env, params = TabularMDP(), ChainParams()
+    hp = dqn.HParams(lr=1e-2, exploration_fraction=0.0, eps_end=1.0)
+    counts = {}
+    for n in (1, 2, 4, 8, 16):
+        cfg = small_config(total_samples=4096, eval_every=2048, num_envs=n, train_start=0)
+        trainer = dqn.make_train(cfg, env, table_qmodel(), params)
+        state, metrics = jax.jit(trainer.train)(jax.random.key(0), hp)
+        counts[n] = int(state.updates)
+    assert set(counts.values()) == {4096 // 4}, counts
+
+
+# --------------------------------------------------------------------------------------------
+# Determinism, sweeps, chunks, checkpoints
+
+
+def _small_trainer(total=4000, chunk=2000):
+    """A small MLP on the tabular MDP: quick to compile, and its runs depend on every source
+    of randomness (initialisation, exploration, transitions, replay sampling)."""
+    env, params = TabularMDP(), ChainParams()
+    cfg = small_config(total_samples=total, eval_every=chunk, train_start=500)
+    return dqn.make_train(cfg, env, mlp_qmodel(jnp.zeros(N_STATES), N_ACTIONS, (8,)), params)
+
+
+def test_seeds_differ_and_a_run_is_the_same_alone_or_in_a_sweep():
+    trainer = _small_trainer()
+    seeds, hp, _ = sweep.grid(dqn.HParams(exploration_fraction=0.2, eps_end=0.05), 3, lr=[1e-3])
+    state, metrics = sweep.train(trainer, sweep.run_keys(seeds), hp)
+    params = np.asarray(state.params)
+    assert not np.array_equal(params[0], params[1]) and not np.array_equal(params[1], params[2])
+    one = dqn.HParams(lr=1e-3, exploration_fraction=0.2, eps_end=0.05)
+    alone, _ = sweep.train(trainer, sweep.run_keys([2]), sweep.stack([one]))
+    np.testing.assert_array_equal(np.asarray(alone.params)[0], params[2])
+    plain, _ = jax.jit(trainer.train)(sweep.run_keys([2])[0], one)
+    np.testing.assert_array_equal(np.asarray(plain.params), params[2])
+    # Different hyperparameters inside one sweep: each run uses its own learning rate.
+    seeds2, hp2, settings = sweep.grid(dqn.HParams(), 1, lr=[1e-3, 1e-2])
+    state2, _ = sweep.train(trainer, sweep.run_keys(seeds2), hp2)
+    assert settings == [{"lr": 1e-3, "seed": 0}, {"lr": 1e-2, "seed": 0}]
+    assert not np.array_equal(np.asarray(state2.params)[0], np.asarray(state2.params)[1])
+
+
+def test_chunked_run_equals_one_program_and_resumes_identically(tmp_path):
+    trainer = _small_trainer(total=6000, chunk=2000)
+    seeds, hp, settings = sweep.grid(dqn.HParams(lr=1e-3), 2)
+    keys = sweep.run_keys(seeds)
+    whole, whole_metrics = sweep.train(trainer, keys, hp)
+    res = sweep.run(trainer, keys, hp, settings=settings, progress=False)
+    np.testing.assert_array_equal(np.asarray(res.state.params), np.asarray(whole.params))
+    np.testing.assert_array_equal(res.metrics["eval_score"], whole_metrics["eval_score"])
+    # Interrupted after one chunk, then resumed from the checkpoint.
+    ck, log = tmp_path / "state.npz", tmp_path / "metrics.csv"
+    part = sweep.run(
+        trainer,
+        keys,
+        hp,
+        settings=settings,
+        checkpoint_path=ck,
+        csv_path=log,
+        stop_after=1,
+        progress=False,
+    )
+    assert part.metrics["eval_score"].shape == (2, 1)
+    resumed = sweep.run(
+        trainer, keys, hp, settings=settings, checkpoint_path=ck, csv_path=log, progress=False
+    )
+    assert resumed.resumed_from_chunk == 1
+    np.testing.assert_array_equal(np.asarray(resumed.state.params), np.asarray(whole.params))
+    np.testing.assert_allclose(resumed.metrics["eval_score"], whole_metrics["eval_score"])
+    lines = log.read_text().splitlines()
+    assert len(lines) == 1 + 2 * 3 and lines[0].startswith("run,seed,chunk,")
+
+
+def test_checkpoint_refuses_a_different_architecture(tmp_path):
+    small = mlp_qmodel(jnp.zeros(4), 3, (8,))
+    big = mlp_qmodel(jnp.zeros(4), 3, (16,))
+    path = checkpoint.save(tmp_path / "net.npz", small.init(jax.random.key(0)), {"hidden": [8]})
+    restored, config = checkpoint.restore(path, small.init(jax.random.key(1)))
+    assert config == {"hidden": [8]}
+    np.testing.assert_array_equal(
+        np.asarray(restored["params"]["MLP_0"]["Dense_0"]["kernel"]),
+        np.asarray(small.init(jax.random.key(0))["params"]["MLP_0"]["Dense_0"]["kernel"]),
+    )
+    with pytest.raises(
+        ValueError,
+        match=r"Dense_0/kernel: stored float32\[4, 8\], expected "
+        r"float32\[4, 16\]",
+    ):
+        checkpoint.restore(path, big.init(jax.random.key(0)))
+    with pytest.raises(FileNotFoundError):
+        checkpoint.restore(tmp_path / "missing.npz", small.init(jax.random.key(0)))
+
+
+def test_sweep_sharded_over_two_devices_equals_one_device():
+    script = textwrap.dedent(
+        """
+        import jax, numpy as np
+        assert len(jax.devices()) == 2
+        import sys; sys.path.insert(0, "tests")
+        from test_dqn import _small_trainer
+        from dcjax import dqn, sweep
+        trainer = _small_trainer(total=4000, chunk=2000)
+        seeds, hp, _ = sweep.grid(dqn.HParams(lr=1e-3), 2)
+        keys = sweep.run_keys(seeds)
+        state, _ = sweep.train(trainer, keys, hp)  # sharded: one run per device
+        assert len(state.params.sharding.device_set) == 2
+        one = jax.devices()[0]
+        for i in range(2):  # each run alone on one device
+            hp_i = jax.tree.map(lambda x: x[i], hp)
+            alone, _ = jax.jit(trainer.train, device=one)(keys[i], hp_i)
+            np.testing.assert_array_equal(np.asarray(state.params)[i], np.asarray(alone.params))
+        vec, _ = sweep.train(trainer, keys, hp, mode="vmap")
+        assert len(vec.params.sharding.device_set) == 2
+        np.testing.assert_allclose(np.asarray(vec.params), np.asarray(state.params), atol=0.05)
+        print("ok")
+        """
+    )
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    out = subprocess.run(
+        [sys.executable, "-c", script],
+        env=env,
+        capture_output=True,
+        text=True,
+        cwd=os.path.dirname(os.path.dirname(__file__)),
+        timeout=600,
+    )
+    assert out.returncode == 0 and "ok" in out.stdout, out.stderr[-3000:]
