@@ -221,7 +221,8 @@ class Trainer:
     init: Any  # (key, hparams) -> TrainState
     chunk: Any  # (state, hparams) -> (state, metrics)
     train: Any  # (key, hparams) -> (state, metrics stacked over chunks)
-    greedy: Any  # (params, obs, hyper) -> action
+    greedy: Any  # (flat params, obs, hyper) -> action
+    unravel: Any  # flat parameter vector (TrainState.params) -> the Q-model's parameter tree
 
 
 def make_train(
@@ -446,7 +447,9 @@ def make_train(
         state = init(key, hp)
         return jax.lax.scan(lambda s, _: chunk(s, hp), state, None, length=config.num_chunks)
 
-    return Trainer(config=config, init=init, chunk=chunk, train=train, greedy=greedy)
+    return Trainer(
+        config=config, init=init, chunk=chunk, train=train, greedy=greedy, unravel=unravel
+    )
 
 
 def _reward_example(env: Environment, params) -> jax.Array:
@@ -460,3 +463,60 @@ def _reward_example(env: Environment, params) -> jax.Array:
         return env.step(key, state, jnp.zeros(shape, jnp.int32), params)[2]
 
     return jax.eval_shape(one_step)
+
+
+# --------------------------------------------------------------------------------------------
+# The paper's settings (shared/spec/algorithms.md)
+
+
+def crosswalk_config(total_samples: int, **overrides: Any) -> DQNConfig:
+    """Crosswalk DQN: buffer 400k, target every 5000, batch 32, train_freq 4, start 10k,
+    discount 0.99, PER 0.7 / 1e-3; every 20k samples an evaluation on 1000 episodes."""
+    base = dict(
+        total_samples=total_samples,
+        buffer_size=400_000,
+        target_update=5_000,
+        batch_size=32,
+        train_freq=4,
+        train_start=10_000,
+        discount=0.99,
+        per_alpha=0.7,
+        per_eps=1e-3,
+        eval_every=20_000,
+        eval_episodes=1000,
+        eval_max_steps=100,
+    )
+    return DQNConfig(**{**base, **overrides})
+
+
+def fisheries_config(total_samples: int, **overrides: Any) -> DQNConfig:
+    """Fisheries DQN: buffer 500k, target every 2000, batch 32, train_freq 4, start 1k,
+    discount 0.99, PER 0.7 / 1e-3; evaluation on 100 episodes of 100 seasons."""
+    base = dict(
+        total_samples=total_samples,
+        buffer_size=500_000,
+        target_update=2_000,
+        batch_size=32,
+        train_freq=4,
+        train_start=1_000,
+        discount=0.99,
+        per_alpha=0.7,
+        per_eps=1e-3,
+        eval_every=min(total_samples, 10_000),
+        eval_episodes=100,
+        eval_max_steps=100,
+    )
+    return DQNConfig(**{**base, **overrides})
+
+
+CROSSWALK_HIDDEN = {"dqn": (32, 32, 32, 32), "single": (32, 32), "correction": (32, 32)}
+FISHERIES_HIDDEN = (16,)
+FISHERIES_HPARAMS = HParams(lr=1e-4, exploration_fraction=0.2, eps_end=0.05)
+# The paper's best crosswalk schedules (fraction / final epsilon); the single-pedestrian
+# network's is the issue's 0.5 / 0.01.
+CROSSWALK_HPARAMS = {
+    "dqn": HParams(lr=1e-4, exploration_fraction=0.5, eps_end=0.01),
+    "single": HParams(lr=1e-4, exploration_fraction=0.5, eps_end=0.01),
+    "maxmin_correction": HParams(lr=1e-4, exploration_fraction=0.0, eps_end=0.01),
+    "maxsum_correction": HParams(lr=1e-4, exploration_fraction=0.2, eps_end=0.0),
+}

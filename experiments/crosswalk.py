@@ -7,11 +7,18 @@ to cross (seconds, over successful episodes).
 
 ``python -m experiments.crosswalk render --policy rule_based --out DIR``: one episode of a
 policy as a strip of frames (PNG) and an animated GIF.
+
+``python -m experiments.crosswalk single --seeds 5 --budget 500000 --out DIR``: the
+single-pedestrian Q-network (the local problem of the decomposition; k = 4 history, 16 inputs,
+2 x 32, dueling) trained by DQN with the crosswalk hyperparameters (exploration 0.5 / 0.01),
+one run per seed in one program, evaluated every 20k samples on 1000 episodes of the
+single-pedestrian evaluation configuration. Writes ``DIR/single.json`` and ``DIR/checkpoints/``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import time
 from pathlib import Path
@@ -19,12 +26,17 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import matplotlib.pyplot as plt
+import numpy as np
 from tqdm import tqdm
 
+from dcjax import dqn, sweep
 from dcjax.evaluate import EvalResult, fixed_policy, make_evaluator, record_episode
+from dcjax.networks import mlp_qmodel
 from envs_jax import crosswalk as cw
 from envs_jax import render
+from envs_jax.wrappers import KMarkov
 from experiments.common import machine, positive_int, write_json
+from experiments.training import run_sweep, save_policies
 
 CONFIGS = {"train": cw.train, "eval": cw.evaluation}
 
@@ -104,6 +116,97 @@ def print_table(payload: dict) -> None:
             )
 
 
+HISTORY = 4  # the paper's k-Markov approximation
+
+
+def network_for(params: cw.CrosswalkParams, hidden) -> tuple:
+    env = KMarkov(cw.Crosswalk(), HISTORY)
+    obs, _ = env.reset(jax.random.key(0), params)
+    n_actions = len(params.accelerations)
+    network = {
+        "hidden": list(hidden),
+        "n_actions": n_actions,
+        "dueling": True,
+        "heads": [],
+        "obs_shape": list(obs.shape),
+        "history": HISTORY,
+    }
+    return env, mlp_qmodel(obs, n_actions, tuple(hidden), dueling=True), network
+
+
+def learned_metrics(metrics: dict, i: int, chunk: int, params: cw.CrosswalkParams) -> dict:
+    """The crossing metrics of run ``i`` at evaluation ``chunk`` of a training run."""
+    steps = float(metrics["eval_length_success"][i, chunk])
+    return {
+        "crash": float(metrics["eval_rate_crash"][i, chunk]),
+        "success": float(metrics["eval_rate_success"][i, chunk]),
+        "timeout": float(metrics["eval_rate_timeout"][i, chunk]),
+        "time_to_cross": None if math.isnan(steps) else steps * params.decision_period,
+    }
+
+
+def single(seeds: int, budget: int, out: Path, num_envs: int = 16) -> dict:
+    train_params, eval_params = cw.single_pedestrian("train"), cw.single_pedestrian("eval")
+    env, qmodel, network = network_for(train_params, dqn.CROSSWALK_HIDDEN["single"])
+    config = dqn.crosswalk_config(budget, num_envs=num_envs)
+    trainer = dqn.make_train(config, env, qmodel, train_params, eval_params)
+    hp = dqn.CROSSWALK_HPARAMS["single"]
+    run_seeds, hparams, settings = sweep.grid(hp, seeds)
+    t0 = time.perf_counter()
+    result = run_sweep(trainer, run_seeds, hparams, settings, out, "crosswalk_single")
+    wall = time.perf_counter() - t0
+    last = result.metrics["samples"].shape[1] - 1
+    per_seed = [learned_metrics(result.metrics, i, last, eval_params) for i in range(seeds)]
+    summary = {}
+    for key in ("crash", "success", "timeout", "time_to_cross"):
+        values = np.array([m[key] for m in per_seed if m[key] is not None], float)
+        summary[key] = {
+            "mean": float(np.mean(values)) if len(values) else None,
+            "stderr": float(np.std(values, ddof=1) / np.sqrt(len(values)))
+            if len(values) > 1
+            else 0.0,
+        }
+    curves = {
+        "samples": result.metrics["samples"][0].tolist(),
+        **{
+            f"{k}_mean": np.mean(result.metrics[f"eval_rate_{k}"], axis=0).tolist()
+            for k in ("crash", "success", "timeout")
+        },
+    }
+    paths = save_policies(
+        result,
+        trainer,
+        settings,
+        out,
+        "crosswalk_single",
+        network,
+        {"env": "crosswalk single_pedestrian('train'), k = 4"},
+    )
+    payload = {
+        "per_seed": per_seed,
+        "seeds": run_seeds,
+        **summary,
+        "curves": curves,
+        "samples": budget,
+        "checkpoints": paths,
+        "settings": {
+            "evaluation": "single-pedestrian evaluation configuration, 1000 episodes, greedy",
+            "num_envs": num_envs,
+            "dqn": dataclasses.asdict(config),
+            "hparams": {
+                "lr": hp.lr,
+                "exploration_fraction": hp.exploration_fraction,
+                "eps_end": hp.eps_end,
+            },
+            "network": network,
+            "wall_time_s": wall,
+            "machine": machine(),
+        },
+    }
+    write_json(out / "single.json", payload)
+    return payload
+
+
 def _seconds(value) -> str:
     return "-" if value is None else f"{value:.2f}"
 
@@ -147,9 +250,30 @@ def main(argv=None) -> None:
     p.add_argument("--config", choices=sorted(CONFIGS), default="eval")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True)
+    p = sub.add_parser("single", help="train the single-pedestrian network, several seeds")
+    p.add_argument("--seeds", type=positive_int, default=5)
+    p.add_argument("--budget", type=positive_int, default=500_000, help="samples per run")
+    p.add_argument("--num-envs", type=positive_int, default=16)
+    p.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
 
-    if args.command == "baselines":
+    if args.command == "single":
+        try:
+            payload = single(args.seeds, args.budget, args.out, args.num_envs)
+        except ValueError as err:  # an invalid budget / num_envs combination, before compiling
+            parser.error(str(err))
+        for i, m in enumerate(payload["per_seed"]):
+            print(
+                f"seed {i}: crash {m['crash']:.3f} success {m['success']:.3f} "
+                f"timeout {m['timeout']:.3f} time to cross {_seconds(m['time_to_cross'])}"
+            )
+        print(
+            f"mean crash {payload['crash']['mean']:.3f}, success "
+            f"{payload['success']['mean']:.3f}; wall time "
+            f"{payload['settings']['wall_time_s']:.0f} s"
+        )
+        print(f"wrote {args.out / 'single.json'}")
+    elif args.command == "baselines":
         payload = baselines(args.episodes, args.out, args.seed)
         print_table(payload)
         print(f"wrote {args.out / 'baselines.json'} ({payload['settings']['wall_time_s']:.0f} s)")

@@ -4,21 +4,31 @@
 random baselines of the paper's bar chart, and the dynamic-programming optima (best stationary
 policy, best time-aware policy) solved on a grid, refined to state the discretisation error, and
 scored by simulation on the real 10-boat environment. Writes ``DIR/baselines.json``.
+
+``python -m experiments.fisheries single --seeds 5 --budget 100000 --out DIR [--lr ...]``: the
+single-boat Q-network (the local problem of the decomposition) trained by DQN with the paper's
+fisheries hyperparameters, one run per seed (and per learning rate with several ``--lr``), all
+in one program. Writes ``DIR/single.json`` (per-seed scores on the local problem, mean and
+standard error, the local problem's DP optimum) and ``DIR/checkpoints/``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 
 import jax
+import numpy as np
 from tqdm import tqdm
 
-from dcjax import planning
+from dcjax import dqn, planning, sweep
 from dcjax.evaluate import fixed_or_random_policy, make_evaluator
-from envs_jax.fisheries import Fisheries, multi_boat
-from experiments.common import machine, positive_int, write_json
+from dcjax.networks import mlp_qmodel
+from envs_jax.fisheries import Fisheries, multi_boat, single_boat
+from experiments.common import machine, positive_float, positive_int, write_json
+from experiments.training import run_sweep, save_policies
 
 PAPER_SCORES = {  # the paper's bar chart (10 boats, 100 episodes)
     "random": 0.84,
@@ -108,6 +118,93 @@ def baselines(episodes: int, out: Path, seed: int = 0, grids=(500, 1000, 2000)) 
     return payload
 
 
+def local_optimum(grid: int = 2000) -> float:
+    """The single-boat problem's best stationary score (DP), from the initial stock."""
+    params = single_boat()
+    model = planning.build(params, grid)
+    solution = planning.solve_stationary(model)
+    values = planning.evaluate_finite(model, solution.policy)
+    return float(model.interpolate(values, float(params.initial_population)))
+
+
+def single_boat_network(params):
+    obs, _ = Fisheries().reset(jax.random.key(0), params)
+    # Dueling, one hidden layer of 16; output (1 boat, 4 local actions).
+    network = {
+        "hidden": list(dqn.FISHERIES_HIDDEN),
+        "n_actions": len(params.actions),
+        "dueling": True,
+        "heads": [1],
+        "obs_shape": list(obs.shape),
+    }
+    qmodel = mlp_qmodel(obs, len(params.actions), dqn.FISHERIES_HIDDEN, dueling=True, heads=(1,))
+    return qmodel, network
+
+
+def single(
+    seeds: int, budget: int, out: Path, lrs: list[float] | None = None, num_envs: int = 16
+) -> dict:
+    params = single_boat()
+    qmodel, network = single_boat_network(params)
+    config = dqn.fisheries_config(budget, num_envs=num_envs)
+    trainer = dqn.make_train(config, Fisheries(), qmodel, params)
+    lrs = lrs or [dqn.FISHERIES_HPARAMS.lr]
+    run_seeds, hparams, settings = sweep.grid(dqn.FISHERIES_HPARAMS, seeds, lr=lrs)
+    t0 = time.perf_counter()
+    result = run_sweep(trainer, run_seeds, hparams, settings, out, "fisheries_single")
+    wall = time.perf_counter() - t0
+    optimum = local_optimum()
+    scores = result.final("eval_score")
+    by_lr = {}
+    for lr in lrs:
+        rows = [i for i, s in enumerate(settings) if s["lr"] == lr]
+        s = scores[rows]
+        by_lr[f"{lr:g}"] = {
+            "scores": s.tolist(),
+            "seeds": [settings[i]["seed"] for i in rows],
+            "mean": float(np.mean(s)),
+            "stderr": float(np.std(s, ddof=1) / np.sqrt(len(s))) if len(s) > 1 else 0.0,
+            "percent_of_optimum": (100 * s / optimum).tolist(),
+            "curve_mean": np.mean(result.metrics["eval_score"][rows], axis=0).tolist(),
+        }
+    best = max(by_lr, key=lambda k: by_lr[k]["mean"])
+    paths = save_policies(
+        result,
+        trainer,
+        settings,
+        out,
+        "fisheries_single",
+        network,
+        {"env": "fisheries single_boat()"},
+    )
+    payload = {
+        **by_lr[best],
+        "lr": float(best),
+        "by_lr": by_lr,
+        "best_lr": float(best),
+        "dp_local_optimum": optimum,
+        "paper_fixed_0.3": PAPER_SCORES["fixed_0.3"],
+        "samples": budget,
+        "checkpoints": paths,
+        "settings": {
+            "seeds": seeds,
+            "num_envs": num_envs,
+            "dqn": dataclasses.asdict(config),
+            "hparams": {
+                "exploration_fraction": dqn.FISHERIES_HPARAMS.exploration_fraction,
+                "eps_end": dqn.FISHERIES_HPARAMS.eps_end,
+                "lr": lrs,
+            },
+            "network": network,
+            "score": "final in-program greedy evaluation, 100 episodes of the local problem",
+            "wall_time_s": wall,
+            "machine": machine(),
+        },
+    }
+    write_json(out / "single.json", payload)
+    return payload
+
+
 def print_table(payload: dict) -> None:
     print(f"{'policy':<16}{'mean':>9}{'stderr':>9}{'paper':>9}{'DP pred.':>10}")
     for name in payload["settings"]["policies"]:
@@ -135,7 +232,34 @@ def main(argv=None) -> None:
         default=[500, 1000, 2000],
         help="DP grid sizes, coarse to fine (the last is used, the difference is the error)",
     )
+    t = sub.add_parser("single", help="train the single-boat network (DQN), several seeds")
+    t.add_argument("--seeds", type=positive_int, default=5)
+    t.add_argument("--budget", type=positive_int, default=100_000, help="samples per run")
+    t.add_argument(
+        "--lr",
+        type=positive_float,
+        nargs="+",
+        default=None,
+        help="learning rate(s); several run as one sweep (default: paper's 1e-4)",
+    )
+    t.add_argument("--num-envs", type=positive_int, default=16)
+    t.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
+    if args.command == "single":
+        try:
+            payload = single(args.seeds, args.budget, args.out, args.lr, args.num_envs)
+        except ValueError as err:  # an invalid budget / num_envs combination, before compiling
+            parser.error(str(err))
+        for lr, row in payload["by_lr"].items():
+            print(
+                f"lr {lr:>7}: mean {row['mean']:.3f} +- {row['stderr']:.3f}  seeds "
+                + " ".join(f"{x:.2f}" for x in row["scores"])
+            )
+        print(
+            f"local DP optimum {payload['dp_local_optimum']:.3f}; "
+            f"wall time {payload['settings']['wall_time_s']:.0f} s"
+        )
+        print(f"wrote {args.out / 'single.json'}")
     if args.command == "baselines":
         if any(g < 2 for g in args.grids):
             parser.error("--grids: every grid size must be >= 2")

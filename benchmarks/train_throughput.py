@@ -1,0 +1,179 @@
+"""Training throughput: samples per second of whole DQN runs, updates included.
+
+``python -m benchmarks.train_throughput --out DIR`` writes ``DIR/train_throughput.json``:
+
+* the crosswalk DQN of the paper (10 pedestrians, k = 4: 88 inputs, 4 x 32 dueling, batch 32,
+  train_freq 4, prioritized replay of 400k) with 1 run, and with 5 runs in one program (both
+  sweep modes: ``map``, bit-identical per run, and ``vmap``);
+* the single-boat fisheries DQN (1 x 16).
+
+Where the time goes, for one crosswalk run: the same chunk is timed with learning switched off
+(environment steps, acting and storing only) and the environment alone with random actions;
+the differences give the cost of acting + storing and of the gradient updates (replay sampling
+and priority updates included). Timings are medians of ``--repeats`` chunks after compilation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dcjax import dqn, sweep
+from dcjax.networks import mlp_qmodel
+from envs_jax import crosswalk as cw
+from envs_jax.fisheries import Fisheries, single_boat
+from envs_jax.wrappers import KMarkov
+from experiments.common import machine, positive_int, write_json
+
+
+def _time_chunks(trainer, runs: int, mode: str, repeats: int) -> dict:
+    keys = sweep.run_keys(list(range(runs)))
+    hp = sweep.stack([dqn.HParams(lr=1e-4, exploration_fraction=0.5, eps_end=0.01)] * runs)
+    init, _ = sweep.program(trainer.init, runs, mode)
+    chunk, _ = sweep.program(trainer.chunk, runs, mode, donate=True)
+    state = init(keys, hp)
+    t0 = time.perf_counter()
+    state, m = chunk(state, hp)
+    jax.block_until_ready(m)
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        state, m = chunk(state, hp)
+        jax.block_until_ready(m)
+        times.append(time.perf_counter() - t0)
+    median = float(np.median(times))
+    samples = trainer.config.eval_every * runs
+    return {
+        "runs": runs,
+        "mode": mode,
+        "samples_per_chunk": samples,
+        "median_chunk_s": median,
+        "samples_per_s": samples / median,
+        "first_chunk_s (compile + run)": compile_s,
+        "updates_per_chunk_per_run": int(np.asarray(m["updates"]).reshape(-1)[0]),
+    }
+
+
+def crosswalk_trainer(num_envs: int, chunk: int, learn: bool, eval_episodes: int):
+    env = KMarkov(cw.Crosswalk(), 4)
+    tp, ep = cw.train(), cw.evaluation()
+    obs, _ = env.reset(jax.random.key(0), tp)
+    qmodel = mlp_qmodel(obs, 4, dqn.CROSSWALK_HIDDEN["dqn"], dueling=True)
+    config = dqn.crosswalk_config(
+        chunk * 100,
+        num_envs=num_envs,
+        eval_every=chunk,
+        eval_episodes=eval_episodes,
+        # Learning from the first vector step (or never): every timed chunk is steady state.
+        train_start=0 if learn else chunk * 100,
+    )
+    return dqn.make_train(config, env, qmodel, tp, ep)
+
+
+def env_only(num_envs: int, steps: int, repeats: int) -> float:
+    """Seconds per vector step of the k = 4 crosswalk with random actions and auto-reset."""
+    env, params = KMarkov(cw.Crosswalk(), 4), cw.train()
+    step = jax.vmap(env.step_autoreset, in_axes=(0, 0, 0, None))
+
+    @jax.jit
+    def run(key):
+        _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, num_envs), params)
+
+        def body(state, k):
+            ka, ks = jax.random.split(k)
+            a = jax.random.randint(ka, (num_envs,), 0, 4)
+            _, state, r, *_ = step(jax.random.split(ks, num_envs), state, a, params)
+            return state, r.sum()
+
+        return jax.lax.scan(body, state, jax.random.split(key, steps))[1].sum()
+
+    run(jax.random.key(0)).block_until_ready()
+    times = []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        run(jax.random.key(i + 1)).block_until_ready()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times)) / steps
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(
+        prog="python -m benchmarks.train_throughput",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--num-envs", type=positive_int, default=16)
+    parser.add_argument("--chunk", type=positive_int, default=20_000, help="samples per chunk")
+    parser.add_argument("--repeats", type=positive_int, default=3)
+    args = parser.parse_args(argv)
+    n, chunk = args.num_envs, args.chunk
+    rows = []
+
+    full = crosswalk_trainer(n, chunk, True, eval_episodes=10)
+    for runs, mode in ((1, "map"), (5, "map"), (5, "vmap")):
+        row = {
+            "task": "crosswalk DQN (88 inputs, 4 x 32, PER)",
+            "num_envs": n,
+            **_time_chunks(full, runs, mode, args.repeats),
+        }
+        rows.append(row)
+        print(f"{row['task']}, {runs} run(s), {mode}: {row['samples_per_s']:,.0f} samples/s")
+
+    # Where the time goes (one run): no learning, and the environment alone.
+    idle = _time_chunks(crosswalk_trainer(n, chunk, False, 10), 1, "map", args.repeats)
+    steps = chunk // n
+    per_step = {
+        "total": rows[0]["median_chunk_s"] / steps,
+        "no_learning": idle["median_chunk_s"] / steps,
+        "env_only": env_only(n, steps, args.repeats),
+    }
+    breakdown = {
+        "env_steps_us_per_vector_step": 1e6 * per_step["env_only"],
+        "acting_and_storing_us_per_vector_step": 1e6
+        * (per_step["no_learning"] - per_step["env_only"]),
+        "updates_us_per_vector_step": 1e6 * (per_step["total"] - per_step["no_learning"]),
+        "updates_per_vector_step": max(1, n // 4),
+        "note": "per vector step of num_envs samples; chunk time includes one 10-episode "
+        "evaluation; updates include replay sampling and priority updates",
+    }
+    print({k: round(v, 1) if isinstance(v, float) else v for k, v in breakdown.items()})
+
+    env, params = Fisheries(), single_boat()
+    obs, _ = env.reset(jax.random.key(0), params)
+    qmodel = mlp_qmodel(obs, 4, dqn.FISHERIES_HIDDEN, heads=(1,))
+    fconfig = dqn.fisheries_config(
+        100 * 10_000, num_envs=n, train_start=0, eval_every=10_000, eval_episodes=10
+    )
+    ftrainer = dqn.make_train(fconfig, env, qmodel, params)
+    for runs in (1, 5):
+        row = {
+            "task": "fisheries single-boat DQN (1 x 16, PER)",
+            "num_envs": n,
+            **_time_chunks(ftrainer, runs, "map", args.repeats),
+        }
+        rows.append(row)
+        print(f"{row['task']}, {runs} run(s): {row['samples_per_s']:,.0f} samples/s")
+
+    out = args.out / "train_throughput.json"
+    write_json(
+        out,
+        {
+            "rows": rows,
+            "crosswalk_breakdown": breakdown,
+            "machine": machine(),
+            "jax_devices": [str(d) for d in jax.devices()],
+            "dtype": str(jnp.zeros(1).dtype),
+        },
+    )
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,79 @@
+"""Shared by the training commands: run a sweep with progress and logs, save every policy."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from dcjax import checkpoint, sweep
+from dcjax.dqn import DQNConfig, HParams, Trainer
+
+
+def run_sweep(
+    trainer: Trainer,
+    seeds: list[int],
+    hparams: HParams,
+    settings: list[dict],
+    out: Path,
+    name: str,
+    resume_state: bool = True,
+    checkpoint_every: int = 5,
+) -> sweep.SweepResult:
+    """Train all runs; metrics stream to ``out/<name>_metrics.csv``; the whole training
+    state is checkpointed every ``checkpoint_every`` chunks to ``out/<name>_state.npz``
+    (removed at the end), so an interrupted command resumes where it stopped."""
+    state_path = out / f"{name}_state.npz" if resume_state else None
+    result = sweep.run(
+        trainer,
+        sweep.run_keys(seeds),
+        hparams,
+        settings=settings,
+        csv_path=out / f"{name}_metrics.csv",
+        checkpoint_path=state_path,
+        checkpoint_every=checkpoint_every,
+        desc=name,
+    )
+    if state_path is not None and state_path.exists():
+        state_path.unlink()  # the finished policies are saved separately, much smaller
+    return result
+
+
+def save_policies(
+    result: sweep.SweepResult,
+    trainer: Trainer,
+    settings: list[dict],
+    out: Path,
+    name: str,
+    network: dict,
+    extra: dict | None = None,
+) -> list[str]:
+    """One checkpoint per run: the Q-network's parameters with everything needed to rebuild
+    and evaluate it (network architecture, learner config, hyperparameters, seed, metrics)."""
+    paths = []
+    flat = np.asarray(result.state.params)
+    for i, run_settings in enumerate(settings):
+        params = trainer.unravel(jax.numpy.asarray(flat[i]))
+        tag = "_".join(
+            f"{k}{v:g}" if isinstance(v, float) else f"{k}{v}" for k, v in run_settings.items()
+        )
+        path = out / "checkpoints" / f"{name}_{tag}.npz"
+        config = {
+            "name": name,
+            "network": network,
+            "dqn": dataclasses.asdict(trainer.config),
+            "run": run_settings,
+            "final_metrics": {k: float(v[i, -1]) for k, v in result.metrics.items()},
+            **(extra or {}),
+        }
+        json.dumps(config)  # fail early on anything that is not plain data
+        checkpoint.save(path, params, config)
+        paths.append(str(path))
+    return paths
+
+
+def config_dict(config: DQNConfig) -> dict:
+    return dataclasses.asdict(config)
