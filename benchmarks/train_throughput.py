@@ -7,10 +7,10 @@
   sweep modes: ``map``, bit-identical per run, and ``vmap``);
 * the single-boat fisheries DQN (1 x 16).
 
-Where the time goes, for one crosswalk run: the same chunk is timed with learning switched off
-(environment steps, acting and storing only) and the environment alone with random actions;
-the differences give the cost of acting + storing and of the gradient updates (replay sampling
-and priority updates included). Timings are medians of ``--repeats`` chunks after compilation.
+Where the time goes, for one crosswalk run: the environment alone with random actions, and the
+cost of one gradient update (replay sampling and priority updates included) from the
+difference with a run making one update per vector step instead of four. Timings are medians
+of ``--repeats`` chunks after compilation.
 """
 
 from __future__ import annotations
@@ -60,7 +60,7 @@ def _time_chunks(trainer, runs: int, mode: str, repeats: int) -> dict:
     }
 
 
-def crosswalk_trainer(num_envs: int, chunk: int, learn: bool, eval_episodes: int):
+def crosswalk_trainer(num_envs: int, chunk: int, eval_episodes: int, train_freq: int = 4):
     env = KMarkov(cw.Crosswalk(), 4)
     tp, ep = cw.train(), cw.evaluation()
     obs, _ = env.reset(jax.random.key(0), tp)
@@ -70,8 +70,8 @@ def crosswalk_trainer(num_envs: int, chunk: int, learn: bool, eval_episodes: int
         num_envs=num_envs,
         eval_every=chunk,
         eval_episodes=eval_episodes,
-        # Learning from the first vector step (or never): every timed chunk is steady state.
-        train_start=0 if learn else chunk * 100,
+        train_freq=train_freq,
+        train_start=0,  # learning from the first vector step: every timed chunk is steady
     )
     return dqn.make_train(config, env, qmodel, tp, ep)
 
@@ -116,7 +116,7 @@ def main(argv=None) -> None:
     n, chunk = args.num_envs, args.chunk
     rows = []
 
-    full = crosswalk_trainer(n, chunk, True, eval_episodes=10)
+    full = crosswalk_trainer(n, chunk, eval_episodes=10)
     for runs, mode in ((1, "map"), (5, "map"), (5, "vmap")):
         row = {
             "task": "crosswalk DQN (88 inputs, 4 x 32, PER)",
@@ -126,22 +126,24 @@ def main(argv=None) -> None:
         rows.append(row)
         print(f"{row['task']}, {runs} run(s), {mode}: {row['samples_per_s']:,.0f} samples/s")
 
-    # Where the time goes (one run): no learning, and the environment alone.
-    idle = _time_chunks(crosswalk_trainer(n, chunk, False, 10), 1, "map", args.repeats)
+    # Where the time goes (one run). Updates are masked, never skipped (a conditional would
+    # copy the replay buffer), so learning cannot simply be switched off: instead the same
+    # run with one update per vector step (train_freq = num_envs) gives the cost of an update
+    # by difference, and the environment is timed alone.
     steps = chunk // n
-    per_step = {
-        "total": rows[0]["median_chunk_s"] / steps,
-        "no_learning": idle["median_chunk_s"] / steps,
-        "env_only": env_only(n, steps, args.repeats),
-    }
+    few = _time_chunks(crosswalk_trainer(n, chunk, 10, train_freq=n), 1, "map", args.repeats)
+    total = rows[0]["median_chunk_s"] / steps
+    one_update = few["median_chunk_s"] / steps
+    updates = max(1, n // 4)
+    per_update = (total - one_update) / (updates - 1) if updates > 1 else float("nan")
+    env_s = env_only(n, steps, args.repeats)
     breakdown = {
-        "env_steps_us_per_vector_step": 1e6 * per_step["env_only"],
-        "acting_and_storing_us_per_vector_step": 1e6
-        * (per_step["no_learning"] - per_step["env_only"]),
-        "updates_us_per_vector_step": 1e6 * (per_step["total"] - per_step["no_learning"]),
-        "updates_per_vector_step": max(1, n // 4),
-        "note": "per vector step of num_envs samples; chunk time includes one 10-episode "
-        "evaluation; updates include replay sampling and priority updates",
+        "vector_step_us": 1e6 * total,
+        "env_steps_us": 1e6 * env_s,
+        "gradient_update_us_each (replay sampling and priorities included)": 1e6 * per_update,
+        "updates_per_vector_step": updates,
+        "acting_storing_and_rest_us": 1e6 * (total - env_s - updates * per_update),
+        "note": f"per vector step of {n} samples; a chunk includes one 10-episode evaluation",
     }
     print({k: round(v, 1) if isinstance(v, float) else v for k, v in breakdown.items()})
 

@@ -332,11 +332,13 @@ def test_same_key_same_episode_and_vmap_equals_loop():
 
     def run(key):
         obs, s = ENV.reset(key, params)
-        out = [obs]
-        for t in range(6):
-            obs, s, r, *_ = ENV.step(jax.random.fold_in(key, t), s, t % 4, params)
-            out.append(obs)
-        return jnp.stack(out)
+
+        def body(s, t):
+            obs, s, *_ = ENV.step(jax.random.fold_in(key, t), s, t % 4, params)
+            return s, obs
+
+        _, rest = jax.lax.scan(body, s, jnp.arange(6))
+        return jnp.concatenate([obs[None], rest])
 
     batched = np.asarray(jax.jit(jax.vmap(run))(keys))
     run_one = jax.jit(run)

@@ -1,0 +1,78 @@
+"""The training commands at a tiny budget: files, structure, and policies that reload."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dcjax import checkpoint
+from dcjax.networks import mlp_qmodel
+from experiments import crosswalk as cw_exp
+from experiments import fisheries as fi_exp
+
+
+def _reload(path):
+    config = checkpoint.read_config(path)
+    net = config["network"]
+    qmodel = mlp_qmodel(
+        jnp.zeros(net["obs_shape"]),
+        net["n_actions"],
+        tuple(net["hidden"]),
+        net["dueling"],
+        tuple(net["heads"]),
+    )
+    params, _ = checkpoint.restore(path, qmodel.init(jax.random.key(0)))
+    return qmodel, params, config
+
+
+def test_fisheries_single_command(tmp_path):
+    fi_exp.main(
+        [
+            "single",
+            "--seeds",
+            "2",
+            "--budget",
+            "2000",
+            "--lr",
+            "1e-3",
+            "3e-3",
+            "--out",
+            str(tmp_path),
+        ]
+    )
+    payload = json.loads((tmp_path / "single.json").read_text())
+    assert set(payload["by_lr"]) == {"0.001", "0.003"}
+    for row in payload["by_lr"].values():
+        assert len(row["scores"]) == 2 and row["seeds"] == [0, 1]
+        assert all(0.0 <= s < 20.0 for s in row["scores"])
+    assert payload["dp_local_optimum"] == pytest.approx(13.864, abs=0.01)
+    assert payload["best_lr"] in (1e-3, 3e-3) and len(payload["checkpoints"]) == 4
+    qmodel, params, config = _reload(payload["checkpoints"][0])
+    q = qmodel.apply(params, jnp.array([0.5]))
+    assert q.shape == (1, 4) and config["run"] == {"lr": 1e-3, "seed": 0}
+    assert np.isfinite(np.asarray(q)).all()
+    assert (tmp_path / "fisheries_single_metrics.csv").exists()
+    assert not (tmp_path / "fisheries_single_state.npz").exists()  # removed once finished
+
+
+def test_crosswalk_single_command(tmp_path):
+    cw_exp.main(["single", "--seeds", "2", "--budget", "20000", "--out", str(tmp_path)])
+    payload = json.loads((tmp_path / "single.json").read_text())
+    assert len(payload["per_seed"]) == 2
+    for m in payload["per_seed"]:
+        assert m["crash"] + m["success"] + m["timeout"] == pytest.approx(1.0, abs=1e-6)
+    assert payload["curves"]["samples"] == [20000]
+    qmodel, params, config = _reload(payload["checkpoints"][1])
+    assert config["network"]["obs_shape"] == [4, 4] and config["run"] == {"seed": 1}
+    assert qmodel.apply(params, jnp.zeros((4, 4))).shape == (4,)
+
+
+def test_training_commands_refuse_bad_budgets(tmp_path):
+    with pytest.raises(SystemExit):
+        fi_exp.main(["single", "--budget", "2500", "--out", str(tmp_path)])  # not 16-aligned
+    with pytest.raises(SystemExit):
+        fi_exp.main(["single", "--lr", "-1", "--out", str(tmp_path)])
