@@ -183,13 +183,19 @@ def select(q: jax.Array, action: jax.Array) -> jax.Array:
 
 
 def td_target(
-    reward, terminated, q_next_online, q_next_target, discount: float, double: bool
+    reward, terminated, q_next_online, q_next_target, discount: float, double: bool, mix=None
 ) -> jax.Array:
     """``r + gamma (1 - terminated) Q_target(s', a*)``, a* = argmax of the online (double DQN)
-    or target network. Shapes: q_next_* (B, *agents, A); reward (B,) or (B, *agents)."""
+    or target network. Shapes: q_next_* (B, *agents, A); reward (B,) or (B, *agents).
+
+    ``mix`` (see ``QModel.mix``) combines the agents' next values, and per-agent rewards."""
     chooser = q_next_online if double else q_next_target
     best = jnp.argmax(chooser, axis=-1)
     q_next = select(q_next_target, best)
+    if mix is not None:
+        if reward.ndim == q_next.ndim:
+            reward = mix(reward)
+        q_next = mix(q_next)
     reward = _expand_like(reward, q_next)
     alive = _expand_like(1.0 - terminated.astype(jnp.float32), q_next)
     return reward + discount * alive * q_next
@@ -231,9 +237,15 @@ def make_train(
     qmodel: QModel,
     env_params: Any,
     eval_params: Any = None,
+    eval_env: Environment | None = None,
 ) -> Trainer:
-    """Build the training program for ``qmodel`` on ``env`` (train / evaluation parameters)."""
+    """Build the training program for ``qmodel`` on ``env`` (train / evaluation parameters).
+
+    ``eval_env``: where the greedy evaluations run, if not ``env`` (e.g. the environment
+    without a reward wrapper used for training, so scores keep their usual meaning).
+    """
     eval_params = env_params if eval_params is None else eval_params
+    eval_env = env if eval_env is None else eval_env
     stats_env = EpisodeStatistics(env)
     n = config.num_envs
     space = env.action_space(env_params)
@@ -296,7 +308,7 @@ def make_train(
             q, q_next_online = both[:b], jax.lax.stop_gradient(both[b:])
         else:
             q, q_next_online = q_batch(params, batch["obs"], hyper), None
-        q_sa = select(q, batch["action"])
+        q_sa = qmodel.mix(select(q, batch["action"]))
         q_next_target = q_batch(target_params, batch["next_obs"], hyper)
         target = td_target(
             batch["reward"],
@@ -305,10 +317,15 @@ def make_train(
             q_next_target,
             config.discount,
             config.double,
+            qmodel.mix,
         )
         td = q_sa - jax.lax.stop_gradient(target)
         per_example = jnp.mean(huber(td, config.huber_delta).reshape(td.shape[0], -1), axis=1)
-        return jnp.mean(weights * per_example), td
+        loss = jnp.mean(weights * per_example)
+        if qmodel.penalty is not None:
+            penalty = jax.vmap(qmodel.penalty, in_axes=(None, 0, None))
+            loss = loss + jnp.mean(penalty(unravel(params), batch["obs"], hyper))
+        return loss, td
 
     def update(state: TrainState, hp: HParams, key, active):
         """One gradient step; where ``active`` is False nothing changes.
@@ -396,7 +413,7 @@ def make_train(
         params, hyper = theta
         return greedy(params, obs, hyper)
 
-    run_episode = rollout(env, eval_params, greedy_policy, config.eval_max_steps)
+    run_episode = rollout(eval_env, eval_params, greedy_policy, config.eval_max_steps)
 
     def evaluate(key, params, hyper) -> dict:
         keys = jax.random.split(key, config.eval_episodes)

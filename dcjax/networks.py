@@ -22,13 +22,28 @@ import jax
 import jax.numpy as jnp
 
 
+def _identity(x):
+    return x
+
+
 @dataclasses.dataclass(frozen=True)
 class QModel:
-    """``init(key) -> params``; ``apply(params, obs, hyper) -> q (*action_shape, n_actions)``."""
+    """``init(key) -> params``; ``apply(params, obs, hyper) -> q (*action_shape, n_actions)``.
+
+    Two optional parts, both used by the learner without knowing what the model is:
+
+    * ``mix``: how the values of the agents' chosen actions combine into the value the TD error
+      is measured on, ``(B, *agents) -> (B, ...)``; identity (default) gives one TD error per
+      agent, VDN's mean gives one for the team. Per-agent rewards are mixed the same way.
+    * ``penalty(params, obs, hyper) -> ()``: a term added to the loss for one observation
+      (e.g. ``lambda * mean(delta^2)`` keeping a correction small).
+    """
 
     init: Callable[[jax.Array], Any]
     apply: Callable[[Any, jax.Array, Any], jax.Array]
     hyper: Any = None  # default value of ``hyper`` (a pytree of floats, or None)
+    mix: Callable[[jax.Array], jax.Array] = _identity
+    penalty: Callable[[Any, jax.Array, Any], jax.Array] | None = None
 
 
 class MLP(nn.Module):
@@ -87,3 +102,26 @@ def mlp_qmodel(
         init=lambda key: net.init(key, obs_example),
         apply=lambda params, obs, hyper=None: net.apply(params, obs),
     )
+
+
+def per_agent_qmodel(
+    obs_example: jax.Array,
+    n_agents: int,
+    n_actions: int,
+    hidden: Sequence[int],
+    dueling: bool = True,
+) -> QModel:
+    """One network per agent, each on the whole observation: (agents, A).
+
+    The agents' parameters are stacked and the networks vmapped, not looped (decomposed DQN
+    of the fisheries, and the per-boat corrections).
+    """
+    net = QNetwork(tuple(hidden), n_actions, dueling)
+
+    def init(key):
+        return jax.vmap(lambda k: net.init(k, obs_example))(jax.random.split(key, n_agents))
+
+    def apply(params, obs, hyper=None):
+        return jax.vmap(lambda p: net.apply(p, obs))(params)
+
+    return QModel(init=init, apply=apply)

@@ -104,3 +104,31 @@ class EpisodeStatistics(Environment):
 
     def action_space(self, params):
         return self.env.action_space(params)
+
+
+class GlobalReward(Environment):
+    """Every agent receives the team's reward: the sum of the per-agent rewards.
+
+    For learners that train each agent on the global reward (decomposed DQN of the fisheries);
+    ``info["individual_reward"]`` keeps the original vector.
+    """
+
+    def __init__(self, env: Environment):
+        self.env = env
+
+    def default_params(self):
+        return self.env.default_params()
+
+    def reset(self, key, params):
+        return self.env.reset(key, params)
+
+    def step(self, key, state, action, params):
+        obs, state, reward, terminated, truncated, info = self.env.step(key, state, action, params)
+        shared = jnp.broadcast_to(jnp.sum(reward), jnp.shape(reward))
+        return obs, state, shared, terminated, truncated, {**info, "individual_reward": reward}
+
+    def observation_space(self, params):
+        return self.env.observation_space(params)
+
+    def action_space(self, params):
+        return self.env.action_space(params)

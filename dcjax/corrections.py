@@ -1,0 +1,112 @@
+"""Deep corrections: a learned correction ``delta`` on top of a frozen low-fidelity value.
+
+``Q(s, a) = f(s, Q_lo(s, a), delta(s, a; theta))``; by default the paper's additive form
+``Q_lo + w * delta``. ``Q_lo`` is any pure function of one observation returning action values
+of the same shape as ``delta``: a fused decomposition of frozen networks, a DP table, a
+rule-based controller's value, or zero (then this is plain DQN). It is a closure of the
+Q-model, not part of its parameters: it gets no gradient and no optimizer state.
+
+The correction weight ``w`` is the Q-model's hyperparameter (``HParams.q``), so a sweep can vary
+it without recompiling; its default is 1 for the fisheries and 0.1 for the crosswalk (the
+released experiments).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from dcjax import fusion
+from dcjax.networks import QModel
+
+QLo = Callable[[jax.Array], jax.Array]  # one observation -> action values
+Combine = Callable[[jax.Array, jax.Array, jax.Array, jax.Array], jax.Array]
+
+
+def additive(obs, q_lo, delta, w):
+    """The paper's form: ``Q_lo + w * delta``."""
+    return q_lo + w * delta
+
+
+def multiplicative(obs, q_lo, delta, w):
+    """``Q_lo * (1 + w * delta)``: a relative correction (delta = 0 keeps Q_lo)."""
+    return q_lo * (1.0 + w * delta)
+
+
+FORMS: dict[str, Combine] = {"additive": additive, "multiplicative": multiplicative}
+
+
+def corrected(
+    q_lo: QLo,
+    delta: QModel,
+    weight: float = 1.0,
+    form: str | Combine = "additive",
+    regularization: float = 0.0,
+) -> QModel:
+    """The corrected Q-model: trainable parameters are ``delta``'s only.
+
+    ``form``: "additive", "multiplicative", or any differentiable ``f(obs, q_lo, delta, w)``.
+    ``regularization`` = lambda adds ``lambda * mean(delta^2)`` to the loss.
+    ``hyper``: ``{"w": weight}`` (sweepable).
+    """
+    combine = FORMS.get(form) if isinstance(form, str) else form
+    if combine is None:
+        raise ValueError(f"invalid form={form!r}: one of {sorted(FORMS)} or a callable")
+    if regularization < 0:
+        raise ValueError(f"invalid regularization={regularization}: must be >= 0")
+
+    def frozen(obs):
+        return jax.lax.stop_gradient(q_lo(obs))
+
+    def apply(params, obs, hyper):
+        w = weight if hyper is None else hyper["w"]
+        return combine(obs, frozen(obs), delta.apply(params, obs, None), w)
+
+    penalty = None
+    if regularization > 0:
+        penalty = lambda params, obs, hyper: (
+            regularization * jnp.mean(delta.apply(params, obs, None) ** 2)
+        )
+    return QModel(
+        init=delta.init, apply=apply, hyper={"w": float(weight)}, mix=delta.mix, penalty=penalty
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Low-fidelity values
+
+
+def zero_q_lo(shape: tuple[int, ...]) -> QLo:
+    """Q_lo = 0: the corrected model is then plain DQN on the correction network."""
+    return lambda obs: jnp.zeros(shape, jnp.float32)
+
+
+def frozen_q(qmodel: QModel, params: Any, hyper: Any = None) -> QLo:
+    """A trained Q-model with fixed parameters, as a function of the observation."""
+    return lambda obs: qmodel.apply(params, obs, hyper)
+
+
+def decomposed_q_lo(
+    q_local: QLo, decompose: Callable[[jax.Array], jax.Array], fuse: str | fusion.Reduction
+) -> QLo:
+    """The fused decomposition: ``fuse_i q_local(sub_obs_i)`` with ``sub_obs = decompose(obs)``.
+
+    Crosswalk: ``decompose = envs_jax.crosswalk.decompose`` (k x 22 -> 10 x 16) and
+    ``q_local`` the single-pedestrian network, fused by "sum" or "min".
+    """
+    reduce = fusion.get(fuse)
+    return lambda obs: reduce(jax.vmap(q_local)(decompose(obs)))
+
+
+def per_agent_q_lo(q_local: QLo, local_obs: Callable[[jax.Array], jax.Array]) -> QLo:
+    """One local value per agent, unfused: (agents, A). Boats: boat i's single-boat value on
+    its own region's stock, ``local_obs(obs) = obs[:, None]`` (n, 1)."""
+
+    def q(obs):
+        values = jax.vmap(q_local)(local_obs(obs))
+        return values.reshape(values.shape[0], -1)
+
+    return q

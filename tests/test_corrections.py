@@ -1,0 +1,139 @@
+"""Fusion, corrections and VDN: brute force on small cases, frozen parts, and the learner."""
+
+from __future__ import annotations
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from tests_helpers import N_ACTIONS, N_STATES, ChainParams, TabularMDP, optimal_q, small_config
+
+from dcjax import corrections, dqn, fusion, vdn
+from dcjax.networks import mlp_qmodel, per_agent_qmodel
+from envs_jax import crosswalk as cw
+
+
+def test_fusions_and_factorised_joint_argmax_against_brute_force():
+    rng = np.random.default_rng(0)
+    q_local = jnp.asarray(rng.normal(size=(5, 4)))
+    np.testing.assert_allclose(np.asarray(fusion.fuse_sum(q_local)), np.asarray(q_local).sum(0))
+    np.testing.assert_allclose(np.asarray(fusion.fuse_min(q_local)), np.asarray(q_local).min(0))
+    custom = fusion.get(lambda q: jnp.max(q, axis=0))
+    np.testing.assert_allclose(np.asarray(custom(q_local)), np.asarray(q_local).max(0))
+    with pytest.raises(ValueError, match="fusion="):
+        fusion.get("product")
+    for n_agents in (1, 2, 3, 4):
+        q = rng.normal(size=(n_agents, 4))
+        joint = max(
+            itertools.product(range(4), repeat=n_agents),
+            key=lambda a: sum(q[i, a[i]] for i in range(n_agents)),
+        )
+        got = np.asarray(fusion.joint_argmax(jnp.asarray(q)))
+        assert tuple(got.tolist()) == joint
+        assert float(fusion.joint_value(jnp.asarray(q), jnp.asarray(got))) == pytest.approx(
+            sum(q[i, joint[i]] for i in range(n_agents)), rel=1e-5
+        )
+
+
+def test_decomposed_q_lo_fuses_the_single_network_over_slots():
+    single = mlp_qmodel(jnp.zeros((4, 4)), 4, (8,))
+    params = single.init(jax.random.key(0))
+    q_single = corrections.frozen_q(single, params)
+    hist = jax.random.normal(jax.random.key(1), (4, 22))
+    subs = cw.decompose(hist)
+    per_slot = np.stack([np.asarray(q_single(subs[i].reshape(4, 4))) for i in range(10)])
+    q_sum = corrections.decomposed_q_lo(lambda x: q_single(x.reshape(4, 4)), cw.decompose, "sum")
+    q_min = corrections.decomposed_q_lo(lambda x: q_single(x.reshape(4, 4)), cw.decompose, "min")
+    np.testing.assert_allclose(np.asarray(q_sum(hist)), per_slot.sum(0), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(q_min(hist)), per_slot.min(0), rtol=1e-5)
+
+
+def test_the_correction_trains_delta_only():
+    lo_net = mlp_qmodel(jnp.zeros(3), 2, (4,))
+    lo_params = lo_net.init(jax.random.key(0))
+    delta = mlp_qmodel(jnp.zeros(3), 2, (5,))
+    q = corrections.corrected(corrections.frozen_q(lo_net, lo_params), delta, weight=0.1)
+    params = q.init(jax.random.key(1))
+    # Only the correction's parameters exist to be trained (and to get optimizer state).
+    assert jax.tree.structure(params) == jax.tree.structure(delta.init(jax.random.key(1)))
+    obs = jnp.array([0.3, -0.2, 0.5])
+    expected = lo_net.apply(lo_params, obs) + 0.1 * delta.apply(params, obs)
+    np.testing.assert_allclose(
+        np.asarray(q.apply(params, obs, q.hyper)), np.asarray(expected), rtol=1e-6
+    )
+
+    # No gradient reaches Q_lo's parameters even when they are differentiated explicitly.
+    def through_lo(lo_p):
+        model = corrections.corrected(corrections.frozen_q(lo_net, lo_p), delta, 0.1)
+        return jnp.sum(model.apply(params, obs, None))
+
+    grads = jax.grad(through_lo)(lo_params)
+    assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree.leaves(grads))
+    mult = corrections.corrected(
+        corrections.frozen_q(lo_net, lo_params), delta, 0.5, form="multiplicative"
+    )
+    np.testing.assert_allclose(
+        np.asarray(mult.apply(params, obs, None)),
+        np.asarray(lo_net.apply(lo_params, obs) * (1 + 0.5 * delta.apply(params, obs))),
+        rtol=1e-6,
+    )
+    with pytest.raises(ValueError, match="form="):
+        corrections.corrected(corrections.zero_q_lo((2,)), delta, form="cubic")
+    reg = corrections.corrected(corrections.zero_q_lo((2,)), delta, regularization=0.5)
+    assert float(reg.penalty(params, obs, None)) == pytest.approx(
+        0.5 * float(jnp.mean(delta.apply(params, obs) ** 2)), rel=1e-6
+    )
+
+
+def _table_delta():
+    init = lambda key: {"table": jnp.zeros((N_STATES, N_ACTIONS))}
+    from dcjax.networks import QModel
+
+    return QModel(init=init, apply=lambda params, obs, hyper=None: obs @ params["table"])
+
+
+def test_a_correction_on_a_perfect_q_lo_stays_near_zero_and_keeps_the_optimal_policy():
+    q_star = jnp.asarray(optimal_q(), jnp.float32)
+    model = corrections.corrected(lambda obs: obs @ q_star, _table_delta(), weight=1.0)
+    # A wide Huber zone: with the default (1) the loss's fixed point is a pseudo-median of the
+    # TD targets, which sits ~0.1 below Q* on this MDP whose next-state values spread by +-1.
+    cfg = small_config(total_samples=12_000, eval_every=6000, huber_delta=10.0)
+    trainer = dqn.make_train(cfg, TabularMDP(), model, ChainParams())
+    hp = dqn.HParams(lr=3e-2, exploration_fraction=0.0, eps_end=1.0, q={"w": 1.0})
+    state, _ = jax.jit(trainer.train)(jax.random.key(0), hp)
+    delta = np.asarray(state.params).reshape(N_STATES, N_ACTIONS)
+    assert np.abs(delta).max() < 0.1  # TD noise only: the prior is already right
+    np.testing.assert_array_equal(
+        (np.asarray(q_star) + delta).argmax(1), np.asarray(q_star).argmax(1)
+    )
+
+
+def test_a_correction_on_a_zero_q_lo_is_plain_dqn():
+    env, params = TabularMDP(), ChainParams()
+    cfg = small_config(total_samples=4000, eval_every=2000)
+    hp = dqn.HParams(lr=3e-2, exploration_fraction=0.0, eps_end=1.0)
+    plain = dqn.make_train(cfg, env, _table_delta(), params)
+    zero = corrections.corrected(corrections.zero_q_lo((N_ACTIONS,)), _table_delta(), 1.0)
+    corr = dqn.make_train(cfg, env, zero, params)
+    s1, _ = jax.jit(plain.train)(jax.random.key(3), hp)
+    s2, _ = jax.jit(corr.train)(jax.random.key(3), hp.replace(q={"w": 1.0}))
+    np.testing.assert_allclose(np.asarray(s1.params), np.asarray(s2.params), atol=1e-6)
+
+
+def test_per_agent_networks_and_vdn_shapes():
+    obs = jnp.linspace(0.5, 1.5, 10)
+    per_agent = per_agent_qmodel(obs, 10, 4, (16,))
+    p = per_agent.init(jax.random.key(0))
+    q = per_agent.apply(p, obs)
+    assert q.shape == (10, 4)
+    assert not np.allclose(np.asarray(q[0]), np.asarray(q[1]))  # separate initialisations
+    boats = vdn.vdn_agents(jnp.zeros(1), lambda o: o[:, None], 4, (8,))
+    pv = boats.init(jax.random.key(0))
+    qv = boats.apply(pv, obs)
+    assert qv.shape == (10, 4)
+    np.testing.assert_allclose(np.asarray(boats.mix(qv[None, :, 0])), [float(jnp.mean(qv[:, 0]))])
+    walkers = vdn.vdn_entities(jnp.zeros(16), cw.decompose, 4)
+    pw = walkers.init(jax.random.key(0))
+    assert walkers.apply(pw, jnp.zeros((4, 22))).shape == (4,)
