@@ -45,12 +45,16 @@ def corrected(
     weight: float = 1.0,
     form: str | Combine = "additive",
     regularization: float = 0.0,
+    lo_params: Any = None,
 ) -> QModel:
     """The corrected Q-model: trainable parameters are ``delta``'s only.
 
     ``form``: "additive", "multiplicative", or any differentiable ``f(obs, q_lo, delta, w)``.
     ``regularization`` = lambda adds ``lambda * mean(delta^2)`` to the loss.
-    ``hyper``: ``{"w": weight}`` (sweepable).
+    ``hyper``: ``{"w": weight}`` (sweepable). With ``lo_params`` (a pytree), ``q_lo`` is
+    called as ``q_lo(obs, lo)`` and ``hyper`` is ``{"w": weight, "lo": lo_params}``: each run
+    of a sweep can then correct its own frozen network (stacked into ``HParams.q``), still
+    without gradients or optimizer state for it.
     """
     combine = FORMS.get(form) if isinstance(form, str) else form
     if combine is None:
@@ -58,21 +62,23 @@ def corrected(
     if regularization < 0:
         raise ValueError(f"invalid regularization={regularization}: must be >= 0")
 
-    def frozen(obs):
-        return jax.lax.stop_gradient(q_lo(obs))
+    def frozen(obs, hyper):
+        if lo_params is None:
+            return jax.lax.stop_gradient(q_lo(obs))
+        lo = lo_params if hyper is None else hyper["lo"]
+        return jax.lax.stop_gradient(q_lo(obs, jax.lax.stop_gradient(lo)))
 
     def apply(params, obs, hyper):
         w = weight if hyper is None else hyper["w"]
-        return combine(obs, frozen(obs), delta.apply(params, obs, None), w)
+        return combine(obs, frozen(obs, hyper), delta.apply(params, obs, None), w)
 
     penalty = None
     if regularization > 0:
         penalty = lambda params, obs, hyper: (
             regularization * jnp.mean(delta.apply(params, obs, None) ** 2)
         )
-    return QModel(
-        init=delta.init, apply=apply, hyper={"w": float(weight)}, mix=delta.mix, penalty=penalty
-    )
+    hyper = {"w": float(weight)} if lo_params is None else {"w": float(weight), "lo": lo_params}
+    return QModel(init=delta.init, apply=apply, hyper=hyper, mix=delta.mix, penalty=penalty)
 
 
 # --------------------------------------------------------------------------------------------

@@ -69,6 +69,7 @@ class QNetwork(nn.Module):
     n_actions: int
     dueling: bool = True
     heads: tuple[int, ...] = ()
+    zero_head: bool = False  # output layers start at zero: Q = 0 (a correction starts at Q_lo)
 
     @nn.compact
     def __call__(self, obs):
@@ -77,10 +78,12 @@ class QNetwork(nn.Module):
         n_heads = 1
         for h in self.heads:
             n_heads *= h
-        advantage = nn.Dense(n_heads * self.n_actions)(x).reshape(*self.heads, self.n_actions)
+        init = dict(kernel_init=nn.initializers.zeros) if self.zero_head else {}
+        advantage = nn.Dense(n_heads * self.n_actions, **init)(x)
+        advantage = advantage.reshape(*self.heads, self.n_actions)
         if not self.dueling:
             return advantage
-        value = nn.Dense(n_heads)(x).reshape(*self.heads, 1)
+        value = nn.Dense(n_heads, **init)(x).reshape(*self.heads, 1)
         return dueling(value, advantage)
 
 
@@ -95,9 +98,10 @@ def mlp_qmodel(
     hidden: Sequence[int],
     dueling: bool = True,
     heads: tuple[int, ...] = (),
+    zero_head: bool = False,
 ) -> QModel:
     """Plain DQN's Q-model: a (dueling) MLP on the whole observation."""
-    net = QNetwork(tuple(hidden), n_actions, dueling, tuple(heads))
+    net = QNetwork(tuple(hidden), n_actions, dueling, tuple(heads), zero_head)
     return QModel(
         init=lambda key: net.init(key, obs_example),
         apply=lambda params, obs, hyper=None: net.apply(params, obs),
@@ -110,13 +114,14 @@ def per_agent_qmodel(
     n_actions: int,
     hidden: Sequence[int],
     dueling: bool = True,
+    zero_head: bool = False,
 ) -> QModel:
     """One network per agent, each on the whole observation: (agents, A).
 
     The agents' parameters are stacked and the networks vmapped, not looped (decomposed DQN
     of the fisheries, and the per-boat corrections).
     """
-    net = QNetwork(tuple(hidden), n_actions, dueling)
+    net = QNetwork(tuple(hidden), n_actions, dueling, zero_head=zero_head)
 
     def init(key):
         return jax.vmap(lambda k: net.init(k, obs_example))(jax.random.split(key, n_agents))

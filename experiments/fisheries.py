@@ -244,7 +244,31 @@ def main(argv=None) -> None:
     )
     t.add_argument("--num-envs", type=positive_int, default=16)
     t.add_argument("--out", type=Path, required=True)
+    f = sub.add_parser("figure", help="figure F1: every method on the 10-boat problem")
+    f.add_argument("--quick", action="store_true", help="2 seeds, budgets / 5 (minutes)")
+    f.add_argument("--seeds", type=positive_int, default=None, help="default: 5 (quick: 2)")
+    f.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
+    if args.command == "figure":
+        from experiments.fisheries_f1 import ORDER, figure
+
+        t0 = time.perf_counter()
+        payload = figure(args.out, args.quick, args.seeds)
+        methods, paper = payload["methods"], payload["paper"]
+        optimum = payload["references"]["dp_stationary"]
+        print(f"{'method':<20}{'mean':>8}{'stderr':>8}{'paper':>8}{'% of DP':>9}")
+        for name in ORDER:
+            m = methods[name]
+            p = paper.get(name)
+            print(
+                f"{name:<20}{m['mean']:>8.3f}{m['stderr']:>8.3f}"
+                f"{'' if p is None else f'{p:.2f}':>8}{100 * m['mean'] / optimum:>9.1f}"
+            )
+        print(
+            f"DP stationary {optimum:.3f}, time-aware "
+            f"{payload['references']['dp_time_aware']:.3f}; {time.perf_counter() - t0:.0f} s"
+        )
+        print(f"wrote {args.out / 'fisheries.json'} and {args.out / 'fisheries.png'}")
     if args.command == "single":
         try:
             payload = single(args.seeds, args.budget, args.out, args.lr, args.num_envs)

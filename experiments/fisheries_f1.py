@@ -1,0 +1,328 @@
+"""Figure F1: the fisheries bar chart (``python -m experiments.fisheries figure``).
+
+Policies on the 10-boat problem, each scored on 100 episodes of 100 seasons (the paper's
+score, the sum over seasons of the mean individual reward):
+
+* random and the fixed shares 1.0, 0.5, 0.3, 0.1;
+* max-sum: every boat acts by the single-boat network on its own region (trained on the local
+  problem with 100k samples); no training on the 10-boat problem;
+* max-sum with correction: per-boat corrections ``Q_single(s_i, a_i) + delta_i(s, a_i)`` on the
+  frozen single network of the same seed, 60k more samples, individual rewards;
+* decomposed DQN: one network per boat on the full state, the global reward, 160k samples;
+* VDN for the boats (beyond the paper): a shared per-boat network, team value = mean, 160k;
+* a correction on the DP Q-table of the local problem (a model-based prior), 60k samples;
+* the DP optima (best stationary and best time-aware policy) as reference lines.
+
+Learned methods run 5 seeds each, all seeds of a method in one program. Results are written to
+``DIR/fisheries.json`` after every method, so a rerun skips the finished ones.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from dcjax import corrections, dqn, fusion, planning, sweep, vdn  # noqa: E402
+from dcjax.evaluate import fixed_or_random_policy, make_evaluator  # noqa: E402
+from dcjax.networks import per_agent_qmodel  # noqa: E402
+from envs_jax.fisheries import Fisheries, multi_boat, single_boat  # noqa: E402
+from envs_jax.wrappers import GlobalReward  # noqa: E402
+from experiments.common import machine, write_json  # noqa: E402
+from experiments.training import run_sweep  # noqa: E402
+
+PAPER = {
+    "random": 0.84,
+    "fixed_1.0": 0.42,
+    "fixed_0.5": 0.86,
+    "fixed_0.3": 12.47,
+    "fixed_0.1": 8.47,
+    "max_sum": 12.62,
+    "max_sum_correction": 13.89,
+    "decomposed_dqn": 13.77,
+}
+PRESETS = {
+    # eval_every: samples between in-program evaluations (divides every budget).
+    "full": {
+        "seeds": 5,
+        "single": 100_000,
+        "correction": 60_000,
+        "dqn": 160_000,
+        "eval_every": 20_000,
+    },
+    "quick": {
+        "seeds": 2,
+        "single": 20_000,
+        "correction": 12_000,
+        "dqn": 32_000,
+        "eval_every": 4_000,
+    },
+}
+EPISODES = 100
+NUM_ENVS = 16
+LEARNED = ("max_sum", "max_sum_correction", "decomposed_dqn", "vdn", "dp_correction")
+
+
+def _summary(scores, samples, wall, optimum) -> dict:
+    scores = np.asarray(scores, float)
+    return {
+        "scores": scores.tolist(),
+        "mean": float(scores.mean()),
+        "stderr": float(scores.std(ddof=1) / np.sqrt(len(scores))) if len(scores) > 1 else 0.0,
+        "samples": samples,
+        "wall_time_s": wall,
+        "percent_of_stationary_optimum": (100 * scores / optimum).tolist(),
+    }
+
+
+def local_values(obs: jax.Array) -> jax.Array:
+    """Each boat's own region as the single-boat observation: (10,) -> (10, 1)."""
+    return obs[:, None]
+
+
+def figure(out: Path, quick: bool = False, seeds: int | None = None) -> dict:
+    preset = dict(PRESETS["quick" if quick else "full"])
+    if seeds is not None:
+        preset["seeds"] = seeds
+    path = out / "fisheries.json"
+    results: dict = {}
+    if path.exists():
+        old = json.loads(path.read_text())
+        if old.get("settings", {}).get("preset") == preset:
+            results = old["methods"]  # resume: keep finished methods
+    env, params = Fisheries(), multi_boat()
+    n, n_actions = params.n_boats, len(params.actions)
+    obs0, _ = env.reset(jax.random.key(0), params)
+    key = jax.random.key(2026)
+    run_seeds = list(range(preset["seeds"]))
+
+    def save(refs):
+        payload = {
+            "methods": results,
+            "references": refs,
+            "paper": PAPER,
+            "settings": {
+                "preset": preset,
+                "episodes": EPISODES,
+                "num_envs": NUM_ENVS,
+                "hparams": dataclasses.asdict(dqn.FISHERIES_HPARAMS),
+                "hidden": list(dqn.FISHERIES_HIDDEN),
+                "machine": machine(),
+            },
+        }
+        write_json(path, payload)
+        return payload
+
+    # -- references: the DP optima of the 10-boat problem (aggregate model, grid 1000) -------
+    model10 = planning.build(params, 1000)
+    start = float(params.initial_population)
+    stationary = planning.solve_stationary(model10)
+    refs = {
+        "dp_stationary": model10.interpolate(
+            planning.evaluate_finite(model10, stationary.policy), start
+        ),
+        "dp_time_aware": model10.interpolate(planning.solve_time_aware(model10).value[0], start),
+    }
+    optimum = refs["dp_stationary"]
+
+    # -- baselines ---------------------------------------------------------------------------
+    run_fixed = make_evaluator(
+        env, params, fixed_or_random_policy(env.action_space(params)), EPISODES, 100
+    )
+    for i, (name, theta) in enumerate(
+        [("random", -1)] + [(f"fixed_{a}", j) for j, a in enumerate(params.actions)]
+    ):
+        if name not in results:
+            t0 = time.perf_counter()
+            res = run_fixed(jax.random.fold_in(key, i), theta)
+            results[name] = _summary([res.mean], 0, time.perf_counter() - t0, optimum)
+            results[name]["stderr"] = res.stderr  # over episodes (one policy)
+    save(refs)
+
+    # -- the single-boat network, then max-sum ------------------------------------------------
+    local = single_boat()
+    from experiments.fisheries import single_boat_network
+
+    single_q, _ = single_boat_network(local)
+    single_cfg = dqn.fisheries_config(
+        preset["single"], num_envs=NUM_ENVS, eval_every=preset["eval_every"]
+    )
+    single_trainer = dqn.make_train(single_cfg, Fisheries(), single_q, local)
+    single_params, single_wall = [], 0.0
+    if any(m not in results for m in ("max_sum", "max_sum_correction")):
+        hp_single = sweep.stack([dqn.FISHERIES_HPARAMS] * len(run_seeds))
+        t0 = time.perf_counter()
+        single_res = run_sweep(
+            single_trainer, run_seeds, hp_single, [{"seed": s} for s in run_seeds], out, "f1_single"
+        )
+        single_wall = time.perf_counter() - t0
+        flat = np.asarray(single_res.state.params)
+        single_params = [single_trainer.unravel(jnp.asarray(f)) for f in flat]
+        # The local problem's own score (its DP optimum is 13.864), for reference.
+        results["single_network_local_score"] = _summary(
+            single_res.final("eval_score"), preset["single"], single_wall, optimum
+        )
+
+    def q_single_per_boat(obs, lo):
+        return corrections.per_agent_q_lo(lambda x: single_q.apply(lo, x, None), local_values)(obs)
+
+    if "max_sum" not in results:
+        t0 = time.perf_counter()
+        policy = lambda k, obs, lo: fusion.joint_argmax(q_single_per_boat(obs, lo))
+        run = make_evaluator(env, params, policy, EPISODES, 100)
+        scores = [
+            run(jax.random.fold_in(key, 50 + i), single_params[i]).mean
+            for i in range(len(run_seeds))
+        ]
+        results["max_sum"] = _summary(
+            scores, preset["single"], single_wall + time.perf_counter() - t0, optimum
+        )
+        save(refs)
+
+    # Per-boat networks on the full state: decomposed DQN's Q, and the corrections' delta
+    # (whose output layers start at zero, so a correction starts from its low-fidelity policy).
+    per_boat = per_agent_qmodel(obs0, n, n_actions, dqn.FISHERIES_HIDDEN)
+    delta_net = per_agent_qmodel(obs0, n, n_actions, dqn.FISHERIES_HIDDEN, zero_head=True)
+    correction_cfg = dqn.fisheries_config(
+        preset["correction"], num_envs=NUM_ENVS, eval_every=preset["eval_every"]
+    )
+    dqn_cfg = dqn.fisheries_config(
+        preset["dqn"], num_envs=NUM_ENVS, eval_every=preset["eval_every"]
+    )
+
+    def learned(name, trainer, hparams, samples, extra_wall=0.0):
+        if name in results:
+            return
+        t0 = time.perf_counter()
+        res = run_sweep(
+            trainer, run_seeds, hparams, [{"seed": s} for s in run_seeds], out, f"f1_{name}"
+        )
+        results[name] = _summary(
+            res.final("eval_score"), samples, extra_wall + time.perf_counter() - t0, optimum
+        )
+        results[name]["curve_mean"] = np.mean(res.metrics["eval_score"], axis=0).tolist()
+        results[name]["curve_samples"] = res.metrics["samples"][0].tolist()
+        save(refs)
+
+    # -- max-sum with correction: each seed corrects its own single network ------------------
+    if "max_sum_correction" not in results:
+        corrected = corrections.corrected(
+            q_single_per_boat, delta_net, weight=1.0, lo_params=single_params[0]
+        )
+        hp = sweep.stack(
+            [dqn.FISHERIES_HPARAMS.replace(q={"w": 1.0, "lo": p}) for p in single_params]
+        )
+        learned(
+            "max_sum_correction",
+            dqn.make_train(correction_cfg, env, corrected, params),
+            hp,
+            preset["single"] + preset["correction"],
+            single_wall,
+        )
+
+    # -- decomposed DQN (global reward) and VDN -----------------------------------------------
+    hp_plain = sweep.stack([dqn.FISHERIES_HPARAMS] * len(run_seeds))
+    decomposed = dqn.make_train(dqn_cfg, GlobalReward(env), per_boat, params, eval_env=env)
+    learned("decomposed_dqn", decomposed, hp_plain, preset["dqn"])
+    boats_vdn = vdn.vdn_agents(jnp.zeros(1), local_values, n_actions, dqn.FISHERIES_HIDDEN)
+    learned("vdn", dqn.make_train(dqn_cfg, env, boats_vdn, params), hp_plain, preset["dqn"])
+
+    # -- a correction on the DP Q-table of the local problem ----------------------------------
+    model1 = planning.build(local, 1000)
+    q_table = planning.q_table_fn(model1, planning.solve_stationary(model1).q)
+    dp_prior = corrections.per_agent_q_lo(q_table, local_values)
+    dp_corrected = corrections.corrected(dp_prior, delta_net, weight=1.0)
+    hp_w = sweep.stack([dqn.FISHERIES_HPARAMS.replace(q={"w": 1.0})] * len(run_seeds))
+    learned(
+        "dp_correction",
+        dqn.make_train(correction_cfg, env, dp_corrected, params),
+        hp_w,
+        preset["correction"],
+    )
+
+    payload = save(refs)
+    plot(payload, out / "fisheries.png")
+    return payload
+
+
+ORDER = [
+    "random",
+    "fixed_1.0",
+    "fixed_0.5",
+    "fixed_0.3",
+    "fixed_0.1",
+    "max_sum",
+    "max_sum_correction",
+    "decomposed_dqn",
+    "vdn",
+    "dp_correction",
+]
+LABELS = {
+    "random": "random",
+    "fixed_1.0": "greedy 1.0",
+    "fixed_0.5": "0.5",
+    "fixed_0.3": "0.3",
+    "fixed_0.1": "conservative 0.1",
+    "max_sum": "max-sum",
+    "max_sum_correction": "max-sum +\ncorrection",
+    "decomposed_dqn": "decomposed\nDQN",
+    "vdn": "VDN",
+    "dp_correction": "DP prior +\ncorrection",
+}
+
+
+def plot(payload: dict, path: Path) -> None:
+    methods = payload["methods"]
+    names = [m for m in ORDER if m in methods]
+    x = np.arange(len(names))
+    fig, ax = plt.subplots(figsize=(11, 4.8))
+    means = [methods[m]["mean"] for m in names]
+    errs = [methods[m]["stderr"] for m in names]
+    colours = ["#9aa5b1" if not m.startswith(LEARNED) else "#2f6db3" for m in names]
+    ax.bar(x - 0.18, means, 0.36, yerr=errs, capsize=3, color=colours, label="dcjax (ours)")
+    paper = payload["paper"]
+    ax.bar(
+        [i + 0.18 for i, m in enumerate(names) if m in paper],
+        [paper[m] for m in names if m in paper],
+        0.36,
+        color="#e3a33b",
+        label="paper",
+    )
+    refs = payload["references"]
+    ax.axhline(
+        refs["dp_stationary"],
+        color="#2e9b4e",
+        ls="--",
+        lw=1.2,
+        label=f"DP best stationary ({refs['dp_stationary']:.2f})",
+    )
+    ax.axhline(
+        refs["dp_time_aware"],
+        color="#2e9b4e",
+        ls=":",
+        lw=1.2,
+        label=f"DP best time-aware ({refs['dp_time_aware']:.2f})",
+    )
+    for i in range(len(names)):
+        ax.text(i - 0.18, means[i] + errs[i] + 0.2, f"{means[i]:.2f}", ha="center", fontsize=7)
+    ax.set_xticks(x, [LABELS[m] for m in names], fontsize=8)
+    ax.set_ylabel("score (sum over 100 seasons of the mean reward)")
+    seeds = payload["settings"]["preset"]["seeds"]
+    ax.set_title(
+        f"Fisheries, 10 boats: learned methods over {seeds} seeds (mean, standard "
+        "error); 100 episodes each"
+    )
+    ax.legend(fontsize=8, loc="upper left")
+    ax.set_ylim(0, max(15.5, max(means) + 1.5))
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
