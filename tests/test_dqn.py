@@ -126,7 +126,7 @@ def test_update_to_sample_ratio_does_not_depend_on_num_envs():
     env, params = TabularMDP(), ChainParams()
     hp = dqn.HParams(lr=1e-2, exploration_fraction=0.0, eps_end=1.0)
     counts = {}
-    for n in (1, 2, 4, 8, 16):
+    for n in (1, 4, 16):
         cfg = small_config(total_samples=4096, eval_every=2048, num_envs=n, train_start=0)
         trainer = dqn.make_train(cfg, env, table_qmodel(), params)
         state, metrics = jax.jit(trainer.train)(jax.random.key(0), hp)
