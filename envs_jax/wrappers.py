@@ -107,14 +107,18 @@ class EpisodeStatistics(Environment):
 
 
 class GlobalReward(Environment):
-    """Every agent receives the team's reward: the sum of the per-agent rewards.
+    """Every agent receives the team's reward: the sum (default) or the mean of the per-agent
+    rewards (the mean keeps the scale of one agent's reward).
 
     For learners that train each agent on the global reward (decomposed DQN of the fisheries);
     ``info["individual_reward"]`` keeps the original vector.
     """
 
-    def __init__(self, env: Environment):
+    def __init__(self, env: Environment, reduce: str = "sum"):
+        if reduce not in ("sum", "mean"):
+            raise ValueError(f"invalid reduce={reduce!r}: 'sum' or 'mean'")
         self.env = env
+        self.reduce = jnp.sum if reduce == "sum" else jnp.mean
 
     def default_params(self):
         return self.env.default_params()
@@ -124,7 +128,7 @@ class GlobalReward(Environment):
 
     def step(self, key, state, action, params):
         obs, state, reward, terminated, truncated, info = self.env.step(key, state, action, params)
-        shared = jnp.broadcast_to(jnp.sum(reward), jnp.shape(reward))
+        shared = jnp.broadcast_to(self.reduce(reward), jnp.shape(reward))
         return obs, state, shared, terminated, truncated, {**info, "individual_reward": reward}
 
     def observation_space(self, params):

@@ -137,3 +137,20 @@ def test_per_agent_networks_and_vdn_shapes():
     walkers = vdn.vdn_entities(jnp.zeros(16), cw.decompose, 4)
     pw = walkers.init(jax.random.key(0))
     assert walkers.apply(pw, jnp.zeros((4, 22))).shape == (4,)
+
+
+def test_global_reward_shares_the_team_reward():
+    from envs_jax.fisheries import Fisheries, multi_boat
+    from envs_jax.wrappers import GlobalReward
+
+    env, params = Fisheries(), multi_boat(n_boats=3)
+    obs, state = env.reset(jax.random.key(0), params)
+    action = jnp.array([0, 1, 3])
+    _, _, r, *_ = env.step(jax.random.key(1), state, action, params)
+    for reduce, expected in (("sum", jnp.sum(r)), ("mean", jnp.mean(r))):
+        wrapped = GlobalReward(env, reduce)
+        _, _, shared, _, _, info = wrapped.step(jax.random.key(1), state, action, params)
+        np.testing.assert_allclose(np.asarray(shared), float(expected), rtol=1e-6)
+        np.testing.assert_array_equal(np.asarray(info["individual_reward"]), np.asarray(r))
+    with pytest.raises(ValueError, match="reduce="):
+        GlobalReward(env, "max")
