@@ -19,14 +19,15 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from dcjax.evaluate import action_shape
 from envs_jax import crosswalk, fisheries
-from envs_jax.core import Environment, MultiDiscrete
+from envs_jax.core import Environment
 from experiments.common import machine, positive_int, write_json
 
 
 def jax_throughput(env: Environment, params, num_envs: int, steps: int, repeats: int) -> dict:
     space = env.action_space(params)
-    action_shape = (num_envs, space.num_agents) if isinstance(space, MultiDiscrete) else (num_envs,)
+    shape = (num_envs, *action_shape(space))
     step = jax.vmap(env.step_autoreset, in_axes=(0, 0, 0, None))
 
     @jax.jit
@@ -35,7 +36,7 @@ def jax_throughput(env: Environment, params, num_envs: int, steps: int, repeats:
 
         def body(state, key_t):
             key_a, key_s = jax.random.split(key_t)
-            action = jax.random.randint(key_a, action_shape, 0, space.n)
+            action = jax.random.randint(key_a, shape, 0, space.n)
             _, state, reward, *_ = step(jax.random.split(key_s, num_envs), state, action, params)
             return state, reward.sum()
 

@@ -29,7 +29,7 @@ from flax import struct
 from jax.flatten_util import ravel_pytree
 
 from dcjax import replay
-from dcjax.evaluate import rollout
+from dcjax.evaluate import action_shape, rollout
 from dcjax.networks import QModel
 from envs_jax.core import Environment
 from envs_jax.wrappers import EpisodeStatistics
@@ -249,8 +249,7 @@ def make_train(
     stats_env = EpisodeStatistics(env)
     n = config.num_envs
     space = env.action_space(env_params)
-    action_shape = getattr(space, "num_agents", None)
-    action_shape = () if action_shape is None else (action_shape,)
+    actions = action_shape(space)
 
     # The learner keeps the trainable parameters as one flat vector: Adam, clipping, target
     # copies and masking then run as a few wide operations instead of one per layer array
@@ -282,7 +281,7 @@ def make_train(
         )
         example = {
             "obs": obs[0],
-            "action": jnp.zeros(action_shape, jnp.int32),
+            "action": jnp.zeros(actions, jnp.int32),
             "reward": jnp.zeros(_reward_example(env, env_params).shape, jnp.float32),
             "next_obs": obs[0],
             "terminated": jnp.float32(0.0),
@@ -475,9 +474,8 @@ def _reward_example(env: Environment, params) -> jax.Array:
 
     def one_step():
         obs, state = env.reset(key, params)
-        space = env.action_space(params)
-        shape = (space.num_agents,) if hasattr(space, "num_agents") else ()
-        return env.step(key, state, jnp.zeros(shape, jnp.int32), params)[2]
+        actions = jnp.zeros(action_shape(env.action_space(params)), jnp.int32)
+        return env.step(key, state, actions, params)[2]
 
     return jax.eval_shape(one_step)
 

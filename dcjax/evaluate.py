@@ -23,7 +23,8 @@ from envs_jax.core import Discrete, Environment, MultiDiscrete
 Policy = Callable[[jax.Array, jax.Array, Any], jax.Array]
 
 
-def _action_shape(space: Discrete | MultiDiscrete) -> tuple[int, ...]:
+def action_shape(space: Discrete | MultiDiscrete) -> tuple[int, ...]:
+    """The shape of one action: () for one agent, (agents,) for several."""
     return (space.num_agents,) if isinstance(space, MultiDiscrete) else ()
 
 
@@ -34,7 +35,7 @@ def random_policy(space: Discrete | MultiDiscrete) -> Policy:
 
 def fixed_or_random_policy(space: Discrete | MultiDiscrete) -> Policy:
     """``theta`` = an action index every agent always takes, or -1 for uniformly random."""
-    shape = _action_shape(space)
+    shape = action_shape(space)
 
     def policy(key, obs, theta):
         fixed = jnp.full(shape, theta, jnp.int32)
@@ -47,7 +48,7 @@ def fixed_policy(space: Discrete | MultiDiscrete, action: int) -> Policy:
     """Always the same action index (for the boats: every boat takes it)."""
     if not 0 <= action < space.n:
         raise ValueError(f"action index {action} outside 0..{space.n - 1}")
-    const = jnp.full(_action_shape(space), action, jnp.int32)
+    const = jnp.full(action_shape(space), action, jnp.int32)
     return lambda key, obs, theta=None: const
 
 
