@@ -16,13 +16,35 @@ from flax import struct
 from envs_jax.core import Box, Environment
 
 
+class Wrapper(Environment):
+    """Delegates everything to the wrapped environment; subclasses override what they change."""
+
+    def __init__(self, env: Environment):
+        self.env = env
+
+    def default_params(self):
+        return self.env.default_params()
+
+    def reset(self, key, params):
+        return self.env.reset(key, params)
+
+    def step(self, key, state, action, params):
+        return self.env.step(key, state, action, params)
+
+    def observation_space(self, params):
+        return self.env.observation_space(params)
+
+    def action_space(self, params):
+        return self.env.action_space(params)
+
+
 @struct.dataclass
 class HistoryState:
     inner: Any
     history: jax.Array  # (k, *obs_shape), oldest first
 
 
-class KMarkov(Environment):
+class KMarkov(Wrapper):
     """The k-Markov approximation: the observation is the last ``k`` observations, stacked.
 
     Observation shape ``(k, *inner_shape)``, oldest first; at reset the first observation is
@@ -32,11 +54,8 @@ class KMarkov(Environment):
     def __init__(self, env: Environment, k: int = 4):
         if not isinstance(k, int) or k < 1:
             raise ValueError(f"invalid k={k!r}: needs an int >= 1")
-        self.env = env
+        super().__init__(env)
         self.k = k
-
-    def default_params(self):
-        return self.env.default_params()
 
     def reset(self, key, params):
         obs, inner = self.env.reset(key, params)
@@ -54,9 +73,6 @@ class KMarkov(Environment):
         inner = self.env.observation_space(params)
         return Box(inner.low, inner.high, (self.k, *inner.shape))
 
-    def action_space(self, params):
-        return self.env.action_space(params)
-
 
 @struct.dataclass
 class StatsState:
@@ -65,7 +81,7 @@ class StatsState:
     episode_length: jax.Array  # () int32
 
 
-class EpisodeStatistics(Environment):
+class EpisodeStatistics(Wrapper):
     """Adds the running return and length of the episode to ``info``.
 
     ``info["episode_return"]`` and ``info["episode_length"]`` include the current step;
@@ -73,12 +89,6 @@ class EpisodeStatistics(Environment):
     finished episode's totals. Vector rewards (one per agent) are averaged, as the paper's
     fisheries score. Works per environment, so ``vmap`` it like any environment.
     """
-
-    def __init__(self, env: Environment):
-        self.env = env
-
-    def default_params(self):
-        return self.env.default_params()
 
     def reset(self, key, params):
         obs, inner = self.env.reset(key, params)
@@ -99,14 +109,8 @@ class EpisodeStatistics(Environment):
         next_state = StatsState(inner, episode_return, episode_length)
         return obs, next_state, reward, terminated, truncated, info
 
-    def observation_space(self, params):
-        return self.env.observation_space(params)
 
-    def action_space(self, params):
-        return self.env.action_space(params)
-
-
-class GlobalReward(Environment):
+class GlobalReward(Wrapper):
     """Every agent receives the team's reward: the sum (default) or the mean of the per-agent
     rewards (the mean keeps the scale of one agent's reward).
 
@@ -117,22 +121,10 @@ class GlobalReward(Environment):
     def __init__(self, env: Environment, reduce: str = "sum"):
         if reduce not in ("sum", "mean"):
             raise ValueError(f"invalid reduce={reduce!r}: 'sum' or 'mean'")
-        self.env = env
+        super().__init__(env)
         self.reduce = jnp.sum if reduce == "sum" else jnp.mean
-
-    def default_params(self):
-        return self.env.default_params()
-
-    def reset(self, key, params):
-        return self.env.reset(key, params)
 
     def step(self, key, state, action, params):
         obs, state, reward, terminated, truncated, info = self.env.step(key, state, action, params)
         shared = jnp.broadcast_to(self.reduce(reward), jnp.shape(reward))
         return obs, state, shared, terminated, truncated, {**info, "individual_reward": reward}
-
-    def observation_space(self, params):
-        return self.env.observation_space(params)
-
-    def action_space(self, params):
-        return self.env.action_space(params)
