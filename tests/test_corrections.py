@@ -8,7 +8,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from tests_helpers import N_ACTIONS, N_STATES, ChainParams, TabularMDP, optimal_q, small_config
+from tests_helpers import (
+    N_ACTIONS,
+    N_STATES,
+    ChainParams,
+    TabularMDP,
+    optimal_q,
+    small_config,
+    table_qmodel,
+)
 
 from dcjax import corrections, dqn, fusion, vdn
 from dcjax.networks import mlp_qmodel, per_agent_qmodel
@@ -87,16 +95,9 @@ def test_the_correction_trains_delta_only():
     )
 
 
-def _table_delta():
-    init = lambda key: {"table": jnp.zeros((N_STATES, N_ACTIONS))}
-    from dcjax.networks import QModel
-
-    return QModel(init=init, apply=lambda params, obs, hyper=None: obs @ params["table"])
-
-
 def test_a_correction_on_a_perfect_q_lo_stays_near_zero_and_keeps_the_optimal_policy():
     q_star = jnp.asarray(optimal_q(), jnp.float32)
-    model = corrections.corrected(lambda obs: obs @ q_star, _table_delta(), weight=1.0)
+    model = corrections.corrected(lambda obs: obs @ q_star, table_qmodel(), weight=1.0)
     # A wide Huber zone: with the default (1) the loss's fixed point is a pseudo-median of the
     # TD targets, which sits ~0.1 below Q* on this MDP whose next-state values spread by +-1.
     cfg = small_config(total_samples=12_000, eval_every=6000, huber_delta=10.0)
@@ -114,8 +115,8 @@ def test_a_correction_on_a_zero_q_lo_is_plain_dqn():
     env, params = TabularMDP(), ChainParams()
     cfg = small_config(total_samples=4000, eval_every=2000)
     hp = dqn.HParams(lr=3e-2, exploration_fraction=0.0, eps_end=1.0)
-    plain = dqn.make_train(cfg, env, _table_delta(), params)
-    zero = corrections.corrected(corrections.zero_q_lo((N_ACTIONS,)), _table_delta(), 1.0)
+    plain = dqn.make_train(cfg, env, table_qmodel(), params)
+    zero = corrections.corrected(corrections.zero_q_lo((N_ACTIONS,)), table_qmodel(), 1.0)
     corr = dqn.make_train(cfg, env, zero, params)
     s1, _ = jax.jit(plain.train)(jax.random.key(3), hp)
     s2, _ = jax.jit(corr.train)(jax.random.key(3), hp.replace(q={"w": 1.0}))
