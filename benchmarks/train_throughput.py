@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks.env_throughput import jax_throughput
 from dcjax import dqn, sweep
 from dcjax.networks import mlp_qmodel
 from envs_jax import crosswalk as cw
@@ -78,28 +79,8 @@ def crosswalk_trainer(num_envs: int, chunk: int, eval_episodes: int, train_freq:
 
 def env_only(num_envs: int, steps: int, repeats: int) -> float:
     """Seconds per vector step of the k = 4 crosswalk with random actions and auto-reset."""
-    env, params = KMarkov(cw.Crosswalk(), 4), cw.train()
-    step = jax.vmap(env.step_autoreset, in_axes=(0, 0, 0, None))
-
-    @jax.jit
-    def run(key):
-        _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, num_envs), params)
-
-        def body(state, k):
-            ka, ks = jax.random.split(k)
-            a = jax.random.randint(ka, (num_envs,), 0, 4)
-            _, state, r, *_ = step(jax.random.split(ks, num_envs), state, a, params)
-            return state, r.sum()
-
-        return jax.lax.scan(body, state, jax.random.split(key, steps))[1].sum()
-
-    run(jax.random.key(0)).block_until_ready()
-    times = []
-    for i in range(repeats):
-        t0 = time.perf_counter()
-        run(jax.random.key(i + 1)).block_until_ready()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times)) / steps
+    row = jax_throughput(KMarkov(cw.Crosswalk(), 4), cw.train(), num_envs, steps, repeats)
+    return row["median_s"] / steps
 
 
 def main(argv=None) -> None:

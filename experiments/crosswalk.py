@@ -98,8 +98,7 @@ def baselines(episodes: int, out: Path, seed: int = 0) -> dict:
 
 
 def _controller_settings() -> dict:
-    c = cw.RuleBasedController()
-    return {f: getattr(c, f) for f in ("y_low", "y_high", "zone_x", "cautious_v", "margin")}
+    return dataclasses.asdict(cw.RuleBasedController())
 
 
 def print_table(payload: dict) -> None:

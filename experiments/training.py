@@ -10,7 +10,7 @@ import jax
 import numpy as np
 
 from dcjax import checkpoint, sweep
-from dcjax.dqn import DQNConfig, HParams, Trainer
+from dcjax.dqn import HParams, Trainer
 
 
 def run_sweep(
@@ -73,7 +73,3 @@ def save_policies(
         checkpoint.save(path, params, config)
         paths.append(str(path))
     return paths
-
-
-def config_dict(config: DQNConfig) -> dict:
-    return dataclasses.asdict(config)
