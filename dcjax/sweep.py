@@ -155,6 +155,11 @@ def _write_csv(path: Path, metrics: dict, settings: list[dict]) -> None:
     os.replace(tmp, path)
 
 
+def _stack(history: dict[str, list]) -> dict[str, np.ndarray]:
+    """Per-chunk metric lists -> arrays (runs, chunks)."""
+    return {k: np.stack(v, axis=1) for k, v in history.items()}
+
+
 def _tensorboard(log_dir: Path | None):
     if log_dir is None:
         return None
@@ -196,10 +201,10 @@ def run(
     total = trainer.config.num_chunks
     t0 = time.perf_counter()
 
-    template = jax.eval_shape(init, keys, hparams)
     history: dict[str, list] = {}
     start = 0
     if checkpoint_path is not None and Path(checkpoint_path).exists():
+        template = jax.eval_shape(init, keys, hparams)
         state, meta = checkpoint.restore(checkpoint_path, template)
         start = int(meta["chunk"])
         history = {k: [np.asarray(c) for c in v] for k, v in meta["metrics"].items()}
@@ -220,9 +225,8 @@ def run(
                 k: float(np.mean(history[k][-1])) for k in ("eval_score", "loss") if k in history
             }
             bar.set_postfix({k: f"{v:.3g}" for k, v in shown.items()})
-        stacked = {k: np.stack(v, axis=1) for k, v in history.items()}
         if csv_path is not None:
-            _write_csv(Path(csv_path), stacked, settings)
+            _write_csv(Path(csv_path), _stack(history), settings)
         if writer is not None:
             for k, v in metrics.items():
                 writer.add_scalar(k, float(np.mean(v)), int(np.mean(metrics["samples"])))
@@ -236,7 +240,7 @@ def run(
                 },
             )
     bar.close()
-    stacked = {k: np.stack(v, axis=1) for k, v in history.items()} if history else {}
+    stacked = _stack(history)
     return SweepResult(
         state=state,
         metrics=stacked,
