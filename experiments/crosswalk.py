@@ -57,15 +57,18 @@ def make_policy(name: str, params: cw.CrosswalkParams):
     raise ValueError(f"unknown policy {name!r}: one of {policy_names(params)}")
 
 
+def time_to_cross(steps: float, params: cw.CrosswalkParams) -> float | None:
+    """Mean decision steps of the successful episodes in seconds; None (JSON null) if none."""
+    return None if math.isnan(steps) else steps * params.decision_period
+
+
 def crossing_metrics(result: EvalResult, params: cw.CrosswalkParams) -> dict:
     """The paper's metrics: outcome rates (fractions) and the mean time to cross (seconds)."""
-    steps = result.mean_length("success")
     return {
         "crash": result.rate("crash"),
         "success": result.rate("success"),
         "timeout": result.rate("timeout"),
-        # None (JSON null) when no episode succeeded
-        "time_to_cross": None if math.isnan(steps) else steps * params.decision_period,
+        "time_to_cross": time_to_cross(result.mean_length("success"), params),
         "episodes": int(len(result.scores)),
     }
 
@@ -135,12 +138,11 @@ def network_for(params: cw.CrosswalkParams, hidden) -> tuple:
 
 def learned_metrics(metrics: dict, i: int, chunk: int, params: cw.CrosswalkParams) -> dict:
     """The crossing metrics of run ``i`` at evaluation ``chunk`` of a training run."""
-    steps = float(metrics["eval_length_success"][i, chunk])
     return {
         "crash": float(metrics["eval_rate_crash"][i, chunk]),
         "success": float(metrics["eval_rate_success"][i, chunk]),
         "timeout": float(metrics["eval_rate_timeout"][i, chunk]),
-        "time_to_cross": None if math.isnan(steps) else steps * params.decision_period,
+        "time_to_cross": time_to_cross(float(metrics["eval_length_success"][i, chunk]), params),
     }
 
 
