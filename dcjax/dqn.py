@@ -144,6 +144,9 @@ class HParams:
     exploration_fraction: float = 0.5  # fraction of the run over which epsilon decays linearly
     eps_end: float = 0.01
     q: Any = None  # the Q-model's own hyperparameters (e.g. the correction weight)
+    # The run length the schedule is a fraction of; 0 means the config's total_samples. Runs of
+    # several budgets then share one compiled program (``sweep.run(..., num_chunks=...)``).
+    schedule_samples: float = 0.0
 
     def check(self) -> None:
         """Raise a ValueError naming the field (concrete values only)."""
@@ -151,6 +154,7 @@ class HParams:
             ("lr", 0.0, None),
             ("exploration_fraction", 0.0, 1.0),
             ("eps_end", 0.0, 1.0),
+            ("schedule_samples", 0.0, float("inf")),
         ):
             value = jnp.asarray(getattr(self, name))
             if isinstance(value, jax.core.Tracer):
@@ -166,8 +170,10 @@ class HParams:
 
 
 def epsilon(samples: jax.Array, config: DQNConfig, hp: HParams) -> jax.Array:
-    """Linear decay from eps_start to eps_end over exploration_fraction of the run."""
-    decay = jnp.maximum(hp.exploration_fraction * config.total_samples, 1.0)
+    """Linear decay from eps_start to eps_end over exploration_fraction of the run (of
+    ``hp.schedule_samples`` samples when positive, else of ``config.total_samples``)."""
+    length = jnp.where(hp.schedule_samples > 0, hp.schedule_samples, config.total_samples)
+    decay = jnp.maximum(hp.exploration_fraction * length, 1.0)
     frac = jnp.clip(samples / decay, 0.0, 1.0)
     return config.eps_start + frac * (hp.eps_end - config.eps_start)
 

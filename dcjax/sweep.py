@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import io
 import itertools
 import os
@@ -86,6 +87,7 @@ def _place(tree, mesh: Mesh | None):
     return jax.device_put(tree, NamedSharding(mesh, PartitionSpec("runs")))
 
 
+@functools.lru_cache(maxsize=64)
 def program(fn, num_runs: int, mode: str = "map", donate: bool = False):
     """Jit ``fn`` (a function of per-run arguments) over a leading runs axis.
 
@@ -95,6 +97,9 @@ def program(fn, num_runs: int, mode: str = "map", donate: bool = False):
     vectorised kernels depend on the batch width, so results agree only up to float rounding
     (measured: 1e-7 after one chunk, growing through training). With several devices the runs
     axis is split across them (``shard_map``).
+
+    Cached: the same ``fn`` (e.g. one trainer's ``chunk``) is compiled once per shape, however
+    many sweeps run it.
     """
     if mode not in MODES:
         raise ValueError(f"invalid mode={mode!r}: one of {MODES}")
@@ -183,9 +188,12 @@ def run(
     progress: bool = True,
     desc: str = "training",
     mode: str = "map",
+    num_chunks: int | None = None,
 ) -> SweepResult:
     """Train every run chunk by chunk; resume from ``checkpoint_path`` if it exists.
 
+    ``num_chunks``: the run length in chunks, if not the config's (with
+    ``HParams.schedule_samples`` set to match, runs of several budgets share one program).
     ``stop_after``: return after this many chunks in total (for tests of interruption).
     Results are bit-identical to :func:`train` and to an uninterrupted run.
     """
@@ -198,7 +206,9 @@ def run(
     # Donating the state lets XLA update the replay buffers in place between chunks.
     chunk, _ = program(trainer.chunk, num_runs, mode, donate=True)
     hparams = _place(hparams, mesh)
-    total = trainer.config.num_chunks
+    total = trainer.config.num_chunks if num_chunks is None else num_chunks
+    if not isinstance(total, int) or total < 1:
+        raise ValueError(f"invalid num_chunks={num_chunks!r}: needs an int >= 1")
     t0 = time.perf_counter()
 
     history: dict[str, list] = {}

@@ -411,34 +411,23 @@ def multinomial_equal(
 ) -> jax.Array:
     """Spread ``total`` items over ``bins`` equally likely bins: exact Multinomial, int32 (bins,).
 
-    Recursive halving: a segment of m bins holding N items gives Binomial(N, floor(m/2)/m) to its
-    left half. One binomial call per level (ceil(log2 bins) calls), all segments of a level at once.
+    Sequential conditionals: bin i receives Binomial(remaining, 1 / (bins - i)) of what bins
+    0..i-1 left. The bins - 1 draws run as a ``lax.scan``, so the program holds one copy of the
+    binomial sampler (its compile time dominates the fisheries step), with one lane per draw.
     """
     if bins < 1:
         raise ValueError(f"bins must be >= 1, got {bins}")
-    counts = jnp.asarray(total, jnp.int32).reshape(1)
-    sizes = [bins]
-    level = 0
-    while any(m > 1 for m in sizes):
-        split = [m for m in sizes if m > 1]
-        left = np.array([m // 2 for m in split], np.float32)
-        idx = np.array([i for i, m in enumerate(sizes) if m > 1])
-        n_split = counts[idx]
-        p_left = left / np.array(split, np.float32)
-        k = binomial(jax.random.fold_in(key, level), n_split, p_left, sampler)
-        new_counts, new_sizes, j = [], [], 0
-        for i, m in enumerate(sizes):
-            if m > 1:
-                new_counts += [k[j], n_split[j] - k[j]]
-                new_sizes += [m // 2, m - m // 2]
-                j += 1
-            else:
-                new_counts.append(counts[i])
-                new_sizes.append(m)
-        counts = jnp.stack(new_counts)
-        sizes = new_sizes
-        level += 1
-    return counts
+    total = jnp.asarray(total, jnp.int32)
+    if bins == 1:
+        return total.reshape(1)
+
+    def draw(remaining, i):
+        p = 1.0 / (bins - i).astype(jnp.float32)
+        k = binomial(jax.random.fold_in(key, i), remaining, p, sampler)
+        return remaining - k, k
+
+    last, counts = jax.lax.scan(draw, total, jnp.arange(bins - 1))
+    return jnp.concatenate([counts, last.reshape(1)])
 
 
 # --------------------------------------------------------------------------------------------

@@ -6,7 +6,10 @@ policies and the rule-based controller in the training and evaluation configurat
 to cross (seconds, over successful episodes).
 
 ``python -m experiments.crosswalk render --policy rule_based --out DIR``: one episode of a
-policy as a strip of frames (PNG) and an animated GIF.
+policy as a strip of frames (PNG) and an animated GIF; ``--checkpoint PATH`` renders a saved
+network instead (any checkpoint of F2-F5; ``--fuse sum|min`` for a single-pedestrian network
+as its decomposition on the full problem). ``evaluate --checkpoint PATH [--episodes N]``: a
+saved network's collision / success / time-out rates and time to cross.
 
 ``python -m experiments.crosswalk single --seeds 5 --budget 500000 --out DIR``: the
 single-pedestrian Q-network (the local problem of the decomposition; k = 4 history, 16 inputs,
@@ -212,15 +215,51 @@ def _seconds(value) -> str:
     return "-" if value is None else f"{value:.2f}"
 
 
-def render_episode(policy: str, out: Path, config: str = "eval", seed: int = 0) -> dict:
-    params = CONFIGS[config]()
-    env = cw.Crosswalk()
-    episode = record_episode(
-        jax.random.key(seed), env, params, make_policy(policy, params), params.max_steps
-    )
-    title = f"{policy}, {config} configuration, seed {seed}"
+def evaluate_checkpoint(
+    checkpoint: Path, episodes: int = 1000, fuse: str | None = None, seed: int = 0
+) -> dict:
+    """A saved network's crossing metrics on its problem's evaluation configuration."""
+    from experiments.crosswalk_methods import history_env, load_q
+
+    saved = load_q(checkpoint, fuse)
+    act = lambda key, obs, theta=None: jnp.argmax(saved.q(obs)).astype(jnp.int32)
+    run = make_evaluator(history_env(), saved.params, act, episodes, saved.params.max_steps)
+    return {"method": saved.method, **crossing_metrics(run(jax.random.key(seed)), saved.params)}
+
+
+def render_episode(
+    policy: str,
+    out: Path,
+    config: str = "eval",
+    seed: int = 0,
+    checkpoint: Path | None = None,
+    fuse: str | None = None,
+) -> dict:
+    """One episode as a PNG strip and a GIF: a named baseline policy, or a saved network
+    (``checkpoint``; a single-pedestrian network acts alone, or fused by ``fuse`` over the
+    ten slots of the full problem)."""
+    if checkpoint is None:
+        params = CONFIGS[config]()
+        env = cw.Crosswalk()
+        act = make_policy(policy, params)
+        label = policy
+    else:
+        from experiments.crosswalk_methods import history_env, load_q
+
+        saved = load_q(checkpoint, fuse)
+        params = saved.params
+        if config == "train":
+            single = params.max_peds == 1
+            params = cw.single_pedestrian("train") if single else cw.train()
+        env = history_env()
+        act = lambda key, obs, theta=None: jnp.argmax(saved.q(obs)).astype(jnp.int32)
+        label = Path(checkpoint).stem + (f"_{saved.method}" if fuse else "")
+    episode = record_episode(jax.random.key(seed), env, params, act, params.max_steps)
+    if checkpoint is not None:  # draw the crosswalk state inside the k-Markov wrapper
+        episode = dataclasses.replace(episode, states=episode.states.inner)
+    title = f"{label}, {config} configuration, seed {seed}"
     out.mkdir(parents=True, exist_ok=True)
-    stem = out / f"episode_{policy}_{config}_{seed}"
+    stem = out / f"episode_{label}_{config}_{seed}"
     fig = render.episode_strip(episode, params, frames=6, title=title)
     fig.savefig(stem.with_suffix(".png"), dpi=110)
     plt.close(fig)
@@ -248,9 +287,21 @@ def main(argv=None) -> None:
     p.add_argument("--out", type=Path, required=True)
     p = sub.add_parser("render", help="PNG strip and GIF of one episode")
     p.add_argument("--policy", default="rule_based", help="rule_based or accel_<a>, e.g. accel_-2")
+    p.add_argument("--checkpoint", type=Path, default=None, help="a saved network instead")
+    p.add_argument(
+        "--fuse",
+        choices=("sum", "min"),
+        default=None,
+        help="with a single-pedestrian checkpoint: its max-sum / max-min decomposition",
+    )
     p.add_argument("--config", choices=sorted(CONFIGS), default="eval")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True)
+    p = sub.add_parser("evaluate", help="a saved network on the evaluation configuration")
+    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--episodes", type=positive_int, default=1000)
+    p.add_argument("--fuse", choices=("sum", "min"), default=None)
+    p.add_argument("--seed", type=int, default=0)
     p = sub.add_parser("single", help="train the single-pedestrian network, several seeds")
     p.add_argument("--seeds", type=positive_int, default=5)
     p.add_argument("--budget", type=positive_int, default=500_000, help="samples per run")
@@ -274,14 +325,29 @@ def main(argv=None) -> None:
             f"{payload['settings']['wall_time_s']:.0f} s"
         )
         print(f"wrote {args.out / 'single.json'}")
+    elif args.command == "evaluate":
+        try:
+            m = evaluate_checkpoint(args.checkpoint, args.episodes, args.fuse, args.seed)
+        except (FileNotFoundError, ValueError) as err:
+            parser.error(str(err))
+        print(
+            f"{m['method']}: crash {m['crash']:.3f} success {m['success']:.3f} timeout "
+            f"{m['timeout']:.3f} time to cross {_seconds(m['time_to_cross'])} s "
+            f"({m['episodes']} episodes)"
+        )
     elif args.command == "baselines":
         payload = baselines(args.episodes, args.out, args.seed)
         print_table(payload)
         print(f"wrote {args.out / 'baselines.json'} ({payload['settings']['wall_time_s']:.0f} s)")
     else:
-        if args.policy not in policy_names(cw.train()):
+        if args.checkpoint is None and args.policy not in policy_names(cw.train()):
             parser.error(f"unknown --policy {args.policy!r}: one of {policy_names(cw.train())}")
-        info = render_episode(args.policy, args.out, args.config, args.seed)
+        try:
+            info = render_episode(
+                args.policy, args.out, args.config, args.seed, args.checkpoint, args.fuse
+            )
+        except (FileNotFoundError, ValueError) as err:  # a missing or foreign checkpoint
+            parser.error(str(err))
         print(f"{info['outcome']} after {info['steps']} steps, {info['pedestrians']} pedestrians")
         print(f"wrote {info['png']} and {info['gif']}")
 

@@ -38,7 +38,7 @@ from dcjax.networks import per_agent_qmodel  # noqa: E402
 from envs_jax.fisheries import Fisheries, multi_boat, single_boat  # noqa: E402
 from envs_jax.wrappers import GlobalReward  # noqa: E402
 from experiments.common import machine, write_json  # noqa: E402
-from experiments.training import run_sweep  # noqa: E402
+from experiments.training import run_sweep, save_policies  # noqa: E402
 
 PAPER = {
     "random": 0.84,
@@ -66,6 +66,14 @@ PRESETS = {
         "dqn": 32_000,
         "eval_every": 4_000,
     },
+    # For tests only (experiments.reproduce --preset tiny).
+    "tiny": {
+        "seeds": 2,
+        "single": 4_000,
+        "correction": 2_000,
+        "dqn": 4_000,
+        "eval_every": 2_000,
+    },
 }
 EPISODES = 100
 NUM_ENVS = 16
@@ -89,8 +97,14 @@ def local_values(obs: jax.Array) -> jax.Array:
     return obs[:, None]
 
 
-def figure(out: Path, quick: bool = False, seeds: int | None = None) -> dict:
-    preset = dict(PRESETS["quick" if quick else "full"])
+def figure(
+    out: Path, quick: bool = False, seeds: int | None = None, preset_name: str | None = None
+) -> dict:
+    """Run (or resume) F1; ``preset_name`` ("full", "quick", "tiny") overrides ``quick``."""
+    preset_name = preset_name or ("quick" if quick else "full")
+    if preset_name not in PRESETS:
+        raise ValueError(f"unknown preset {preset_name!r}: one of {sorted(PRESETS)}")
+    preset = dict(PRESETS[preset_name])
     if seeds is not None:
         preset["seeds"] = seeds
     path = out / "fisheries.json"
@@ -165,6 +179,10 @@ def figure(out: Path, quick: bool = False, seeds: int | None = None) -> dict:
             single_trainer, run_seeds, hp_single, [{"seed": s} for s in run_seeds], out, "f1_single"
         )
         single_wall = time.perf_counter() - t0
+        network = {"method": "single_boat", "hidden": list(dqn.FISHERIES_HIDDEN)}
+        save_policies(
+            single_res, single_trainer, [{"seed": s} for s in run_seeds], out, "f1_single", network
+        )
         flat = np.asarray(single_res.state.params)
         single_params = [single_trainer.unravel(jnp.asarray(f)) for f in flat]
         # The local problem's own score (its DP optimum is 13.864), for reference.
@@ -203,9 +221,10 @@ def figure(out: Path, quick: bool = False, seeds: int | None = None) -> dict:
         if name in results:
             return
         t0 = time.perf_counter()
-        res = run_sweep(
-            trainer, run_seeds, hparams, [{"seed": s} for s in run_seeds], out, f"f1_{name}"
-        )
+        settings = [{"seed": s} for s in run_seeds]
+        res = run_sweep(trainer, run_seeds, hparams, settings, out, f"f1_{name}")
+        network = {"method": name, "hidden": list(dqn.FISHERIES_HIDDEN), "boats": n}
+        save_policies(res, trainer, settings, out, f"f1_{name}", network)
         results[name] = _summary(
             res.final("eval_score"), samples, extra_wall + time.perf_counter() - t0, optimum
         )

@@ -22,6 +22,8 @@ def run_sweep(
     name: str,
     resume_state: bool = True,
     checkpoint_every: int = 5,
+    mode: str = "map",
+    num_chunks: int | None = None,
 ) -> sweep.SweepResult:
     """Train all runs; metrics stream to ``out/<name>_metrics.csv``; the whole training
     state is checkpointed every ``checkpoint_every`` chunks to ``out/<name>_state.npz``
@@ -36,6 +38,8 @@ def run_sweep(
         checkpoint_path=state_path,
         checkpoint_every=checkpoint_every,
         desc=name,
+        mode=mode,
+        num_chunks=num_chunks,
     )
     if state_path is not None and state_path.exists():
         state_path.unlink()  # the finished policies are saved separately, much smaller
@@ -49,16 +53,24 @@ def save_policies(
     out: Path,
     name: str,
     network: dict,
-    extra: dict | None = None,
+    extra: dict | list[dict] | None = None,
+    tags: list[str] | None = None,
 ) -> list[str]:
     """One checkpoint per run: the Q-network's parameters with everything needed to rebuild
-    and evaluate it (network architecture, learner config, hyperparameters, seed, metrics)."""
+    and evaluate it (network architecture, learner config, hyperparameters, seed, metrics).
+
+    Files are ``out/checkpoints/<name>_<tag>.npz``; the tag defaults to the run's settings.
+    ``extra``: more config entries, the same for every run or one dict per run."""
     paths = []
     flat = np.asarray(result.state.params)
     for i, run_settings in enumerate(settings):
         params = trainer.unravel(jax.numpy.asarray(flat[i]))
-        tag = "_".join(
-            f"{k}{v:g}" if isinstance(v, float) else f"{k}{v}" for k, v in run_settings.items()
+        tag = (
+            tags[i]
+            if tags is not None
+            else "_".join(
+                f"{k}{v:g}" if isinstance(v, float) else f"{k}{v}" for k, v in run_settings.items()
+            )
         )
         path = out / "checkpoints" / f"{name}_{tag}.npz"
         config = {
@@ -67,7 +79,7 @@ def save_policies(
             "dqn": dataclasses.asdict(trainer.config),
             "run": run_settings,
             "final_metrics": {k: float(v[i, -1]) for k, v in result.metrics.items()},
-            **(extra or {}),
+            **((extra[i] if isinstance(extra, list) else extra) or {}),
         }
         json.dumps(config)  # fail early on anything that is not plain data
         checkpoint.save(path, params, config)

@@ -1,0 +1,342 @@
+"""Figure F5: success rate against the training budget (``python -m experiments.budget --out
+DIR [--quick]``).
+
+For each budget B (samples in total, whatever the method does with them), 5 seeds each:
+
+* max-min decomposition: the single-pedestrian network trained on B samples, fused by min;
+* deep correction (max-min): the single network trained on B - 50k samples, then 50k samples
+  for the correction on top of it;
+* DQN on the full problem, B samples;
+* VDN, B samples.
+
+Success rate over 1000 episodes of the evaluation configuration, mean over seeds with the
+standard error across seeds. Exploration schedules are the paper's best (fraction / final
+epsilon): single network and DQN 0.5 / 0.01, correction 0.0 / 0.01; VDN uses DQN's. The
+paper does not say which schedules its budget study used.
+
+All budgets of a method run the same compiled program (the schedule length is a run
+hyperparameter), one vmapped sweep of the seeds per budget. Results go to ``DIR/budget.json``
+after every (method, budget), so a rerun resumes where it stopped; ``DIR/budget.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from dcjax import checkpoint, dqn, sweep  # noqa: E402
+from envs_jax import crosswalk as cw  # noqa: E402
+from experiments import crosswalk_methods as cm  # noqa: E402
+from experiments.common import machine, write_json  # noqa: E402
+from experiments.crosswalk import time_to_cross  # noqa: E402
+from experiments.training import run_sweep, save_policies  # noqa: E402
+
+PRESETS = {
+    "full": {
+        "budgets": [100_000, 150_000, 200_000, 250_000, 300_000, 400_000, 550_000],
+        "correction": 50_000,
+        "seeds": 5,
+        "eval_every": 50_000,
+        "episodes": 1000,
+        "learner": {},
+    },
+    "quick": {
+        "budgets": [100_000, 200_000],
+        "correction": 50_000,
+        "seeds": 2,
+        "eval_every": 50_000,
+        "episodes": 1000,
+        "learner": {},
+    },
+    "tiny": {
+        "budgets": [4_000, 6_000],
+        "correction": 2_000,
+        "seeds": 2,
+        "eval_every": 2_000,
+        "episodes": 50,
+        "learner": {"train_start": 500, "buffer_size": 8_000, "target_update": 1_000},
+    },
+}
+METHODS = ("maxmin", "maxmin_correction", "dqn", "vdn")
+SCHEDULES = {  # (exploration fraction, final epsilon): the paper's best
+    "single": (0.5, 0.01),
+    "maxmin_correction": (0.0, 0.01),
+    "dqn": (0.5, 0.01),
+    "vdn": (0.5, 0.01),
+}
+NUM_ENVS = 16
+
+
+def preset_for(name: str) -> dict:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}: one of {sorted(PRESETS)}")
+    preset = json.loads(json.dumps(PRESETS[name]))
+    if any(b <= preset["correction"] for b in preset["budgets"]):
+        raise ValueError("every budget must exceed the correction's samples")
+    for b in [*preset["budgets"], preset["correction"]]:
+        if b % preset["eval_every"]:
+            raise ValueError(f"budget {b} is not a multiple of eval_every={preset['eval_every']}")
+    return preset
+
+
+def single_budgets(preset: dict) -> list[int]:
+    """Every single-network budget needed: B for the decomposition, B - c for the correction."""
+    c = preset["correction"]
+    return sorted({*preset["budgets"], *(b - c for b in preset["budgets"])})
+
+
+def _stats(values: list[float]) -> dict:
+    v = np.asarray(values, float)
+    return {
+        "mean": float(v.mean()),
+        "stderr": float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0,
+    }
+
+
+def run(out: Path, preset_name: str = "full") -> dict:
+    preset = preset_for(preset_name)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "budget.json"
+    results: dict = {}
+    if path.exists():
+        old = json.loads(path.read_text())
+        if old.get("settings", {}).get("preset") == preset:
+            results = old["results"]
+        else:
+            print(f"{path}: written with other settings; starting over")
+    seeds = list(range(preset["seeds"]))
+    settings = [{"seed": s} for s in seeds]
+    eval_params = cw.evaluation()
+
+    def config(samples: int) -> dqn.DQNConfig:
+        return dqn.crosswalk_config(
+            samples,
+            num_envs=NUM_ENVS,
+            eval_every=preset["eval_every"],
+            eval_episodes=preset["episodes"],
+            **preset["learner"],
+        )
+
+    def save():
+        payload = {
+            "results": results,
+            "curves": curves(results, preset),
+            "settings": {
+                "preset": preset,
+                "preset_name": preset_name,
+                "schedules": SCHEDULES,
+                "num_envs": NUM_ENVS,
+                "evaluation": f"evaluation configuration, {preset['episodes']} episodes, greedy",
+                "machine": machine(),
+            },
+        }
+        write_json(path, payload)
+        return payload
+
+    def sweep_budget(method, trainer, budget, schedule, lo=None, extra=None):
+        """One budget of a method: all seeds in one program, sharing the method's compile."""
+        fraction, eps_end = schedule
+        hp = sweep.stack(
+            [
+                cm.hparams(
+                    fraction, eps_end, None if lo is None else lo[s], schedule_samples=budget
+                )
+                for s in seeds
+            ]
+        )
+        t0 = time.perf_counter()
+        result = run_sweep(
+            trainer,
+            seeds,
+            hp,
+            settings,
+            out,
+            f"budget_{method}_{budget}",
+            resume_state=False,
+            mode="vmap",
+            num_chunks=budget // preset["eval_every"],
+        )
+        wall = time.perf_counter() - t0
+        _, network = cm.model(method, None if lo is None else lo[0])
+        paths = save_policies(
+            result,
+            trainer,
+            settings,
+            out,
+            f"budget_{method}_{budget}",
+            network,
+            extra,
+            [f"seed{s}" for s in seeds],
+        )
+        return result, wall, [str(Path(p).relative_to(out)) for p in paths]
+
+    def learned_record(result, budget, wall, paths, **more):
+        m = result.metrics
+        per_seed = [
+            {
+                "seed": s,
+                **{k: float(m[f"eval_rate_{k}"][i, -1]) for k in ("crash", "success", "timeout")},
+                "time_to_cross": time_to_cross(float(m["eval_length_success"][i, -1]), eval_params),
+                "checkpoint": paths[i],
+            }
+            for i, s in enumerate(seeds)
+        ]
+        return {"samples": budget, "per_seed": per_seed, "wall_time_s": wall, **more}
+
+    # -- the single networks, each budget once -----------------------------------------------
+    singles = results.setdefault("single", {})
+    needed = single_budgets(preset)
+    single_trainer = cm.trainer("single", config(max(needed)))
+    for b in needed:
+        if str(b) not in singles:
+            _, wall, paths = sweep_budget("single", single_trainer, b, SCHEDULES["single"])
+            singles[str(b)] = {"checkpoints": paths, "wall_time_s": wall}
+            save()
+    model, _ = cm.single_model()
+    template = jax.eval_shape(model.init, jax.random.key(0))
+
+    def single_params(b: int) -> list:
+        return [checkpoint.restore(out / p, template)[0] for p in singles[str(b)]["checkpoints"]]
+
+    # -- the max-min decomposition ------------------------------------------------------------
+    evaluate = None
+    for b in preset["budgets"]:
+        name = f"maxmin@{b}"
+        if name in results:
+            continue
+        evaluate = evaluate or cm.decomposition_evaluator("min", preset["episodes"])
+        t0 = time.perf_counter()
+        lo = single_params(b)
+        per_seed = []
+        for s in seeds:
+            metrics = evaluate(jax.random.fold_in(jax.random.key(5), 1000 * b + s), lo[s])
+            per_seed.append({"seed": s, **metrics, "checkpoint": singles[str(b)]["checkpoints"][s]})
+        results[name] = {
+            "samples": b,
+            "per_seed": per_seed,
+            "wall_time_s": singles[str(b)]["wall_time_s"] + time.perf_counter() - t0,
+        }
+        save()
+
+    # -- the correction on the single network of B - c samples -------------------------------
+    c = preset["correction"]
+    correction_trainer = None
+    for b in preset["budgets"]:
+        name = f"maxmin_correction@{b}"
+        if name in results:
+            continue
+        lo = single_params(b - c)
+        correction_trainer = correction_trainer or cm.trainer("maxmin_correction", config(c), lo[0])
+        frozen = [{"lo_checkpoint": Path(p).name} for p in singles[str(b - c)]["checkpoints"]]
+        result, wall, paths = sweep_budget(
+            "maxmin_correction", correction_trainer, c, SCHEDULES["maxmin_correction"], lo, frozen
+        )
+        results[name] = learned_record(
+            result,
+            b,
+            wall + singles[str(b - c)]["wall_time_s"],
+            paths,
+            single_samples=b - c,
+            correction_samples=c,
+        )
+        save()
+
+    # -- DQN and VDN on the full problem -------------------------------------------------------
+    for method in ("dqn", "vdn"):
+        trainer = None
+        for b in preset["budgets"]:
+            name = f"{method}@{b}"
+            if name in results:
+                continue
+            trainer = trainer or cm.trainer(method, config(max(preset["budgets"])))
+            result, wall, paths = sweep_budget(method, trainer, b, SCHEDULES[method])
+            results[name] = learned_record(result, b, wall, paths)
+            save()
+
+    payload = save()
+    plot(payload, out / "budget.png")
+    return payload
+
+
+def curves(results: dict, preset: dict) -> dict:
+    """Per method: budgets, mean success rate and its standard error across seeds."""
+    out = {}
+    for method in METHODS:
+        rows = [results.get(f"{method}@{b}") for b in preset["budgets"]]
+        done = [r for r in rows if r is not None]
+        out[method] = {
+            "budgets": [r["samples"] for r in done],
+            **{
+                k: [_stats([p[key] for p in r["per_seed"]])[k] for r in done]
+                for key, k in (("success", "mean"), ("success", "stderr"))
+            },
+            "crash_mean": [_stats([p["crash"] for p in r["per_seed"]])["mean"] for r in done],
+        }
+    return out
+
+
+COLOURS = {"maxmin": "#2f6db3", "maxmin_correction": "#d9822b", "dqn": "#7a7a7a", "vdn": "#3b9b5a"}
+
+
+def plot(payload: dict, path: Path) -> None:
+    fig, ax = plt.subplots(figsize=(6.8, 4.4))
+    for method, c in payload["curves"].items():
+        if not c["budgets"]:
+            continue
+        x = np.asarray(c["budgets"]) / 1000
+        ax.errorbar(
+            x,
+            100 * np.asarray(c["mean"]),
+            yerr=100 * np.asarray(c["stderr"]),
+            marker="o",
+            ms=4,
+            capsize=3,
+            color=COLOURS[method],
+            label=cm.LABELS[method],
+        )
+    preset = payload["settings"]["preset"]
+    ax.set_xlabel("training budget (thousands of samples)")
+    ax.set_ylabel("success rate (%)")
+    ax.set_title(
+        f"Crosswalk: success against budget ({preset['seeds']} seeds, mean and standard error; "
+        f"{preset['episodes']} episodes)",
+        fontsize=9,
+    )
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(
+        prog="python -m experiments.budget",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--quick", action="store_true", help="the quick preset (minutes)")
+    args = parser.parse_args(argv)
+    payload = run(args.out, "quick" if args.quick else "full")
+    budgets = payload["settings"]["preset"]["budgets"]
+    print(f"{'method':<22}" + "".join(f"{b // 1000:>9}k" for b in budgets))
+    for method, c in payload["curves"].items():
+        cells = "".join(
+            f"{100 * m:>6.1f}±{100 * e:<3.1f}" for m, e in zip(c["mean"], c["stderr"], strict=True)
+        )
+        print(f"{cm.LABELS[method]:<22}{cells}")
+    print(f"wrote {args.out / 'budget.json'} and {args.out / 'budget.png'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,128 @@
+"""Figure F3: collision / success / time-out rates during training of the fastest safe policy
+of each method (``python -m experiments.crosswalk_curves --out DIR``).
+
+Nothing is retrained: every run of F2 evaluated a frozen snapshot every ``eval_every`` samples
+(1000 episodes of the evaluation configuration) inside its training program, and
+``DIR/pareto.json`` holds those histories. This picks, per method (DQN and the two
+corrections), the fastest policy with zero collisions at the end of training (the one with the
+fewest collisions if none is safe) and plots its history. Writes ``DIR/curves.json`` and
+``DIR/curves.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+from experiments import crosswalk_methods as cm  # noqa: E402
+from experiments.common import write_json  # noqa: E402
+from experiments.crosswalk_pareto import representative  # noqa: E402
+
+METHODS = ("dqn", "maxsum_correction", "maxmin_correction")
+NEAR_ZERO = 0.01  # "near 0% collisions": at most 1% of the evaluation episodes
+
+
+def settles_at(samples: list[int], crash: list[float], level: float = NEAR_ZERO) -> int | None:
+    """The first evaluation from which the collision rate stays at or below ``level``."""
+    for i in range(len(crash)):
+        if all(c <= level for c in crash[i:]):
+            return samples[i]
+    return None
+
+
+def run(out: Path) -> dict:
+    path = out / "pareto.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} not found: run experiments.crosswalk_pareto first")
+    pareto = json.loads(path.read_text())
+    curves = {}
+    for method in METHODS:
+        if method not in pareto["methods"]:
+            raise ValueError(
+                f"{path} has no {method} runs yet: finish experiments.crosswalk_pareto"
+            )
+        best, safe = representative(pareto["methods"][method]["runs"])
+        curve = best["curve"]
+        curves[method] = {
+            "config": best["config"],
+            "safe": safe,
+            "exploration_fraction": best["exploration_fraction"],
+            "eps_end": best["eps_end"],
+            "final_time_to_cross": best["time_to_cross"],
+            **curve,
+            "settles_below_1pct_at": settles_at(curve["samples"], curve["crash"]),
+        }
+    payload = {
+        "methods": curves,
+        "near_zero_level": NEAR_ZERO,
+        "paper": "corrections near 0% collisions within about 100k samples; DQN needs 300k+",
+        "settings": {"source": "pareto.json in-training evaluations", **pareto["settings"]},
+    }
+    write_json(out / "curves.json", payload)
+    plot(payload, out / "curves.png")
+    return payload
+
+
+COLOURS = {"dqn": "#7a7a7a", "maxsum_correction": "#2f6db3", "maxmin_correction": "#d9822b"}
+
+
+def plot(payload: dict, path: Path) -> None:
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), sharex=True)
+    titles = {
+        "crash": "collision rate (%)",
+        "success": "success rate (%)",
+        "timeout": "time-outs (%)",
+    }
+    for ax, outcome in zip(axes, ("crash", "success", "timeout"), strict=True):
+        for method, c in payload["methods"].items():
+            label = cm.LABELS[method] + ("" if c["safe"] else " (no safe policy)")
+            ax.plot(
+                [s / 1000 for s in c["samples"]],
+                [100 * v for v in c[outcome]],
+                color=COLOURS[method],
+                lw=1.6,
+                label=label,
+            )
+        ax.set_title(titles[outcome], fontsize=10)
+        ax.set_xlabel("training samples (thousands)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    episodes = payload["settings"]["preset"]["episodes"]
+    fig.suptitle(
+        f"Crosswalk: the fastest safe policy of each method during training "
+        f"(frozen snapshots, {episodes} evaluation episodes)",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(
+        prog="python -m experiments.crosswalk_curves",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--out", type=Path, required=True, help="the folder of pareto.json")
+    args = parser.parse_args(argv)
+    try:
+        payload = run(args.out)
+    except (FileNotFoundError, ValueError) as err:
+        parser.error(str(err))
+    for method, c in payload["methods"].items():
+        print(
+            f"{cm.LABELS[method]:<22} config {c['config']}: collisions stay <= 1% from "
+            f"{c['settles_below_1pct_at']} samples"
+        )
+    print(f"wrote {args.out / 'curves.json'} and {args.out / 'curves.png'}")
+
+
+if __name__ == "__main__":
+    main()

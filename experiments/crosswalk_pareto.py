@@ -1,0 +1,404 @@
+"""Figure F2: Pareto frontiers of the crosswalk methods over a random search of the exploration
+schedule (``python -m experiments.crosswalk_pareto --out DIR [--quick] [--configs K]``).
+
+Each of K sampled configurations (exploration fraction ~ U[0, 0.9], final epsilon ~
+U[0, 0.1]) trains the single-pedestrian network, the max-sum and max-min corrections on top of
+*that* network, and DQN on the full problem. All K runs of a method are one vmapped program.
+Every policy is evaluated on the evaluation configuration (1000 episodes, greedy): collision
+rate and mean time to cross. The decompositions (max-sum, max-min of each single network) are
+evaluated without training on the full problem.
+
+Writes ``DIR/pareto.json`` (one record per policy: method, config, seed, hyperparameters,
+samples, metrics, in-training evaluation curve, checkpoint, wall time) after every method, so
+a rerun resumes at the first unfinished method, and ``DIR/pareto.png`` (two panels, max-sum
+and max-min, each with the DQN, decomposition and correction frontiers).
+
+The paper does not state how many configurations it sampled; the full preset samples 10.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import jax
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from dcjax import checkpoint, dqn, sweep  # noqa: E402
+from envs_jax import crosswalk as cw  # noqa: E402
+from experiments import crosswalk_methods as cm  # noqa: E402
+from experiments.common import machine, positive_int, write_json  # noqa: E402
+from experiments.crosswalk import time_to_cross  # noqa: E402
+from experiments.training import run_sweep, save_policies  # noqa: E402
+
+PRESETS = {
+    "full": {
+        "configs": 10,
+        "dqn": 1_000_000,
+        "single": 500_000,
+        "correction": 500_000,
+        "eval_every": 20_000,
+        "episodes": 1000,
+        "learner": {},
+    },
+    "quick": {
+        "configs": 4,
+        "dqn": 200_000,
+        "single": 160_000,
+        "correction": 60_000,
+        "eval_every": 20_000,
+        "episodes": 1000,
+        "learner": {},
+    },
+    # For tests only: a few thousand samples, a small replay buffer.
+    "tiny": {
+        "configs": 2,
+        "dqn": 4_000,
+        "single": 4_000,
+        "correction": 4_000,
+        "eval_every": 2_000,
+        "episodes": 50,
+        "learner": {"train_start": 500, "buffer_size": 8_000, "target_update": 1_000},
+    },
+}
+SEARCH = {"exploration_fraction": (0.0, 0.9), "eps_end": (0.0, 0.1)}  # the paper's ranges
+SEARCH_SEED = 0
+NUM_ENVS = 16
+# Order of training: the single network first (the decompositions and corrections need it).
+ORDER = ("single", "maxsum", "maxmin", "maxsum_correction", "maxmin_correction", "dqn")
+PAPER_FASTEST_SAFE = {
+    "dqn": 10.70,
+    "maxsum": 10.06,
+    "maxsum_correction": 9.84,
+    "maxmin": 9.65,
+    "maxmin_correction": 8.38,
+}
+PAPER_BEST_HPARAMS = {
+    "dqn": (0.50, 0.01),
+    "maxmin_correction": (0.00, 0.01),
+    "maxsum_correction": (0.20, 0.00),
+}
+
+
+def sample_configs(k: int, seed: int = SEARCH_SEED) -> list[dict]:
+    """K exploration schedules, uniform on the paper's ranges (a fixed, reproducible draw)."""
+    rng = np.random.default_rng(seed)
+    return [
+        {name: float(rng.uniform(lo, hi)) for name, (lo, hi) in SEARCH.items()} for _ in range(k)
+    ]
+
+
+def preset_for(name: str, configs: int | None = None) -> dict:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}: one of {sorted(PRESETS)}")
+    preset = json.loads(json.dumps(PRESETS[name]))
+    if configs is not None:
+        preset["configs"] = configs
+    return preset
+
+
+def learner_config(preset: dict, samples: int) -> dqn.DQNConfig:
+    return dqn.crosswalk_config(
+        samples,
+        num_envs=NUM_ENVS,
+        eval_every=preset["eval_every"],
+        eval_episodes=preset["episodes"],
+        **preset["learner"],
+    )
+
+
+def _curve(metrics: dict, i: int) -> dict:
+    return {
+        "samples": [int(s) for s in metrics["samples"][i]],
+        **{k: [float(v) for v in metrics[f"eval_rate_{k}"][i]] for k in cw_outcomes()},
+    }
+
+
+def cw_outcomes() -> tuple[str, ...]:
+    return ("crash", "success", "timeout")
+
+
+def _final(metrics: dict, i: int) -> dict:
+    params = cw.evaluation()
+    return {
+        **{k: float(metrics[f"eval_rate_{k}"][i, -1]) for k in cw_outcomes()},
+        "time_to_cross": time_to_cross(float(metrics["eval_length_success"][i, -1]), params),
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Pareto analysis: minimise (time to cross, collision rate)
+
+
+def pareto_front(points: list[tuple[float, float]]) -> list[int]:
+    """Indices of the non-dominated points, fastest first. A point dominates another if it is
+    no worse in both objectives and better in one (the paper's definition)."""
+    order = sorted(range(len(points)), key=lambda i: (points[i][0], points[i][1]))
+    front, best_crash = [], math.inf
+    for i in order:
+        if points[i][1] < best_crash:
+            front.append(i)
+            best_crash = points[i][1]
+    return front
+
+
+def _point(run: dict) -> tuple[float, float] | None:
+    if run["time_to_cross"] is None:  # never crossed: no time to report
+        return None
+    return run["time_to_cross"], 100.0 * run["crash"]
+
+
+def fastest_safe(runs: list[dict]) -> dict | None:
+    """The fastest policy with zero collisions in its evaluation, or None."""
+    safe = [r for r in runs if r["crash"] == 0 and r["time_to_cross"] is not None]
+    return min(safe, key=lambda r: r["time_to_cross"]) if safe else None
+
+
+def representative(runs: list[dict]) -> tuple[dict, bool]:
+    """The fastest safe policy; if none is safe, the one with the fewest collisions (then the
+    fastest). Returns (run, safe)."""
+    best = fastest_safe(runs)
+    if best is not None:
+        return best, True
+    key = lambda r: (r["crash"], r["time_to_cross"] if r["time_to_cross"] is not None else 1e9)
+    return min(runs, key=key), False
+
+
+def summary(methods: dict) -> dict:
+    """Per method: the fastest safe time (ours, paper's), its hyperparameters, the frontier."""
+    out = {}
+    for name, entry in methods.items():
+        if name == "single":
+            continue
+        runs = entry["runs"]
+        best = fastest_safe(runs)
+        pts = [_point(r) for r in runs]
+        valid = [i for i, p in enumerate(pts) if p is not None]
+        front = [valid[j] for j in pareto_front([pts[i] for i in valid])]
+        out[name] = {
+            "fastest_safe_time": None if best is None else best["time_to_cross"],
+            "fastest_safe_config": None if best is None else best["config"],
+            "best_hparams": None
+            if best is None
+            else {k: best[k] for k in ("exploration_fraction", "eps_end")},
+            "safe_policies": sum(r["crash"] == 0 for r in runs),
+            "policies": len(runs),
+            "min_crash": min(r["crash"] for r in runs),
+            "frontier": [{"config": runs[i]["config"], "point": pts[i]} for i in front],
+            "paper_fastest_safe_time": PAPER_FASTEST_SAFE.get(name),
+        }
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# The experiment
+
+
+def run(out: Path, preset_name: str = "full", configs: int | None = None) -> dict:
+    preset = preset_for(preset_name, configs)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "pareto.json"
+    search = sample_configs(preset["configs"])
+    methods: dict = {}
+    if path.exists():
+        old = json.loads(path.read_text())
+        if old.get("settings", {}).get("preset") == preset:
+            methods = old["methods"]  # resume: keep the finished methods
+        else:
+            print(f"{path}: written with other settings; starting over")
+    seeds = list(range(preset["configs"]))
+    settings = [{"config": k, **c} for k, c in enumerate(search)]
+    tags = [f"c{k}" for k in seeds]
+
+    def save():
+        payload = {
+            "methods": methods,
+            "summary": summary(methods),
+            "paper": {"fastest_safe_time": PAPER_FASTEST_SAFE, "best_hparams": PAPER_BEST_HPARAMS},
+            "settings": {
+                "preset": preset,
+                "preset_name": preset_name,
+                "search": {k: list(v) for k, v in SEARCH.items()},
+                "search_seed": SEARCH_SEED,
+                "num_envs": NUM_ENVS,
+                "evaluation": f"evaluation configuration, {preset['episodes']} episodes, greedy",
+                "correction_weight": cm.CORRECTION_WEIGHT,
+                "machine": machine(),
+            },
+        }
+        write_json(path, payload)
+        return payload
+
+    def train(method: str, samples: int, lo: list | None = None, extra: list | None = None):
+        config = learner_config(preset, samples)
+        trainer = cm.trainer(method, config, None if lo is None else lo[0])
+        hp = sweep.stack(
+            [
+                cm.hparams(c["exploration_fraction"], c["eps_end"], None if lo is None else lo[k])
+                for k, c in enumerate(search)
+            ]
+        )
+        t0 = time.perf_counter()
+        result = run_sweep(
+            trainer, seeds, hp, settings, out, f"pareto_{method}", resume_state=False, mode="vmap"
+        )
+        wall = time.perf_counter() - t0
+        _, network = cm.model(method, None if lo is None else lo[0])
+        paths = save_policies(
+            result, trainer, settings, out, f"pareto_{method}", network, extra, tags
+        )
+        runs = [
+            {
+                "method": method,
+                **settings[i],
+                "seed": seeds[i],
+                "samples": samples,
+                **_final(result.metrics, i),
+                "curve": _curve(result.metrics, i),
+                "checkpoint": str(Path(paths[i]).relative_to(out)),
+                "sweep_wall_time_s": wall,
+            }
+            for i in range(len(seeds))
+        ]
+        methods[method] = {"runs": runs, "wall_time_s": wall, "samples_per_run": samples}
+        save()
+        return result, trainer
+
+    def single_params() -> list:
+        """Each configuration's single network, from its checkpoint (also after a resume)."""
+        model, _ = cm.single_model()
+        template = jax.eval_shape(model.init, jax.random.key(0))
+        return [
+            checkpoint.restore(out / r["checkpoint"], template)[0]
+            for r in methods["single"]["runs"]
+        ]
+
+    if "single" not in methods:
+        train("single", preset["single"])
+    lo = single_params()
+
+    key = jax.random.key(2019)
+    for j, method in enumerate(("maxsum", "maxmin")):
+        if method in methods:
+            continue
+        t0 = time.perf_counter()
+        evaluate = cm.decomposition_evaluator(cm.FUSIONS[method], preset["episodes"])
+        runs = []
+        for k in tqdm(seeds, desc=f"pareto_{method}"):
+            metrics = evaluate(jax.random.fold_in(key, 100 * j + k), lo[k])
+            single_run = methods["single"]["runs"][k]
+            runs.append(
+                {
+                    "method": method,
+                    **settings[k],
+                    "seed": seeds[k],
+                    "samples": preset["single"],
+                    **{m: metrics[m] for m in ("crash", "success", "timeout", "time_to_cross")},
+                    "checkpoint": single_run["checkpoint"],
+                }
+            )
+        wall = time.perf_counter() - t0
+        for r in runs:
+            r["wall_time_s"] = wall / len(runs) + methods["single"]["wall_time_s"] / len(runs)
+        methods[method] = {"runs": runs, "wall_time_s": wall, "samples_per_run": preset["single"]}
+        save()
+
+    for method in ("maxsum_correction", "maxmin_correction"):
+        if method not in methods:
+            # Each correction's checkpoint names its own frozen network (same folder).
+            frozen = [
+                {"lo_checkpoint": Path(r["checkpoint"]).name} for r in methods["single"]["runs"]
+            ]
+            train(method, preset["correction"], lo, frozen)
+    if "dqn" not in methods:
+        train("dqn", preset["dqn"])
+    payload = save()
+    plot(payload, out / "pareto.png")
+    return payload
+
+
+# --------------------------------------------------------------------------------------------
+# The figure
+
+
+COLOURS = {"dqn": "#7a7a7a", "decomposition": "#2f6db3", "correction": "#d9822b"}
+
+
+def plot(payload: dict, path: Path) -> None:
+    methods = payload["methods"]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.6), sharey=True)
+    for ax, fusion in zip(axes, ("maxsum", "maxmin"), strict=True):
+        groups = [
+            ("dqn", "DQN", COLOURS["dqn"]),
+            (fusion, cm.LABELS[fusion], COLOURS["decomposition"]),
+            (f"{fusion}_correction", cm.LABELS[f"{fusion}_correction"], COLOURS["correction"]),
+        ]
+        for name, label, colour in groups:
+            if name not in methods:
+                continue
+            pts = [p for p in (_point(r) for r in methods[name]["runs"]) if p is not None]
+            if not pts:
+                continue
+            x, y = np.array(pts).T
+            ax.scatter(x, y, s=18, color=colour, alpha=0.55)
+            front = [pts[i] for i in pareto_front(pts)]
+            fx, fy = np.array(front).T
+            ax.step(fx, fy, where="post", color=colour, lw=1.8, label=label)
+            paper = PAPER_FASTEST_SAFE.get(name)
+            if paper is not None:
+                ax.scatter([paper], [0], marker="*", s=110, color=colour, edgecolor="black", lw=0.5)
+        ax.set_title(f"{cm.LABELS[fusion]} fusion")
+        ax.set_xlabel("mean time to cross (s)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    axes[0].set_ylabel("collision rate (%)")
+    episodes = payload["settings"]["preset"]["episodes"]
+    fig.suptitle(
+        f"Crosswalk Pareto frontiers ({payload['settings']['preset']['configs']} sampled "
+        f"schedules, {episodes} evaluation episodes each); stars: the paper's fastest safe "
+        "policies",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def print_summary(payload: dict) -> None:
+    print(f"{'method':<22} {'fastest safe (s)':>16} {'paper':>6} {'safe':>6} {'fraction/eps':>14}")
+    for name, s in payload["summary"].items():
+        ours = "-" if s["fastest_safe_time"] is None else f"{s['fastest_safe_time']:.2f}"
+        paper = "-" if s["paper_fastest_safe_time"] is None else f"{s['paper_fastest_safe_time']}"
+        hp = s["best_hparams"]
+        hp_text = "-" if hp is None else f"{hp['exploration_fraction']:.2f}/{hp['eps_end']:.3f}"
+        print(
+            f"{cm.LABELS[name]:<22} {ours:>16} {paper:>6} "
+            f"{s['safe_policies']:>3}/{s['policies']:<2} {hp_text:>14}"
+        )
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(
+        prog="python -m experiments.crosswalk_pareto",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--quick", action="store_true", help="the quick preset (minutes)")
+    parser.add_argument("--configs", type=positive_int, default=None, help="sampled schedules")
+    args = parser.parse_args(argv)
+    payload = run(args.out, "quick" if args.quick else "full", args.configs)
+    print_summary(payload)
+    print(f"wrote {args.out / 'pareto.json'} and {args.out / 'pareto.png'}")
+
+
+if __name__ == "__main__":
+    main()
