@@ -222,6 +222,7 @@ def run(out: Path, preset_name: str = "full") -> dict:
             per_seed.append({"seed": s, **metrics, "checkpoint": singles[str(b)]["checkpoints"][s]})
         results[name] = {
             "samples": b,
+            "schedule": SCHEDULES["single"],
             "per_seed": per_seed,
             "wall_time_s": singles[str(b)]["wall_time_s"] + time.perf_counter() - t0,
         }
@@ -247,6 +248,8 @@ def run(out: Path, preset_name: str = "full") -> dict:
             paths,
             single_samples=b - c,
             correction_samples=c,
+            schedule=SCHEDULES["maxmin_correction"],
+            single_schedule=SCHEDULES["single"],
         )
         save()
 
@@ -259,7 +262,7 @@ def run(out: Path, preset_name: str = "full") -> dict:
                 continue
             trainer = trainer or cm.trainer(method, config(max(preset["budgets"])))
             result, wall, paths = sweep_budget(method, trainer, b, SCHEDULES[method])
-            results[name] = learned_record(result, b, wall, paths)
+            results[name] = learned_record(result, b, wall, paths, schedule=SCHEDULES[method])
             save()
 
     payload = save()

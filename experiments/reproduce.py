@@ -173,16 +173,25 @@ def f2_section(out: Path) -> list[str]:
         f"single network {preset['single']:,}, corrections {preset['correction']:,} more; "
         f"{preset['episodes']} evaluation episodes per policy.",
         "",
-        "| method | fastest safe time, ours (s) | paper (s) | safe policies | fewest collisions |",
-        "|---|---|---|---|---|",
+        "| method | fastest safe time, ours (s) | its success rate | paper (s) "
+        "| safe policies | fewest collisions |",
+        "|---|---|---|---|---|---|",
     ]
     for name in ("dqn", "maxsum", "maxsum_correction", "maxmin", "maxmin_correction"):
         m = s[name]
+        best = crosswalk_pareto.fastest_safe(payload["methods"][name]["runs"])
+        success = "–" if best is None else f"{100 * best['success']:.1f}%"
         lines.append(
-            f"| {cm.LABELS[name]} | {_fmt(m['fastest_safe_time'])} | "
+            f"| {cm.LABELS[name]} | {_fmt(m['fastest_safe_time'])} | {success} | "
             f"{_fmt(m['paper_fastest_safe_time'])} | {m['safe_policies']}/{m['policies']} | "
             f"{100 * m['min_crash']:.1f}% |"
         )
+    lines += [
+        "",
+        "Safe = no collision in the evaluation episodes (the paper's criterion); the time to "
+        "cross averages the successful episodes only, so a safe policy that mostly waits until "
+        "the time-out shows a low success rate beside its time.",
+    ]
     lines += ["", "| claim (paper) | ours | verdict |", "|---|---|---|"]
     for a, b, paper in (
         ("maxsum_correction", "maxsum", "9.84 < 10.06"),
@@ -192,6 +201,9 @@ def f2_section(out: Path) -> list[str]:
         ("maxmin", "dqn", "9.65 < 10.70"),
     ):
         holds, by = faster_safe(s, a, b)
+        best = crosswalk_pareto.fastest_safe(payload["methods"][a]["runs"])
+        if best is not None and best["success"] < 0.9:
+            by += f" (its policy crosses in {100 * best['success']:.1f}% of the episodes)"
         lines.append(
             f"| fastest safe {cm.LABELS[a]} faster than {cm.LABELS[b]} ({paper}) | {by} | "
             f"{_verdict(holds)} |"

@@ -249,3 +249,26 @@ def test_sweep_sharded_over_two_devices_equals_one_device():
         timeout=600,
     )
     assert out.returncode == 0 and "ok" in out.stdout, out.stderr[-3000:]
+
+
+def test_a_shorter_budget_in_a_longer_program_is_the_shorter_run():
+    """``schedule_samples`` + ``num_chunks``: the budget study runs every budget in one
+    compiled program; a run of B samples there equals a program built for B samples."""
+    hp = dqn.HParams(lr=1e-3, exploration_fraction=0.5, eps_end=0.05)
+    seeds = [0, 1]
+    keys = sweep.run_keys(seeds)
+    short = sweep.run(_small_trainer(total=4000), keys, sweep.stack([hp] * 2), progress=False)
+    long_trainer = _small_trainer(total=8000)
+    hp_b = sweep.stack([hp.replace(schedule_samples=4000.0)] * 2)
+    part = sweep.run(long_trainer, keys, hp_b, progress=False, num_chunks=2)
+    np.testing.assert_array_equal(np.asarray(part.state.params), np.asarray(short.state.params))
+    np.testing.assert_array_equal(part.metrics["epsilon"], short.metrics["epsilon"])
+    np.testing.assert_array_equal(part.metrics["eval_score"], short.metrics["eval_score"])
+    # The compiled chunk is shared: the same trainer's program is not built again.
+    assert sweep.program(long_trainer.chunk, 2, "map", True) is sweep.program(
+        long_trainer.chunk, 2, "map", True
+    )
+    with pytest.raises(ValueError, match="num_chunks"):
+        sweep.run(long_trainer, keys, hp_b, progress=False, num_chunks=0)
+    with pytest.raises(ValueError, match="schedule_samples"):
+        dqn.HParams(schedule_samples=-1.0).check()

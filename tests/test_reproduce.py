@@ -1,0 +1,194 @@
+"""The crosswalk figures' analysis by hand, and ``experiments.reproduce`` end to end: the tiny
+preset killed mid-way and resumed gives the report of an uninterrupted run."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+import time
+
+import jax
+import numpy as np
+import pytest
+
+from envs_jax import crosswalk as cw
+from experiments import crosswalk_curves, crosswalk_pareto, policy_slices, reproduce
+from experiments.crosswalk_methods import load_q
+
+# --------------------------------------------------------------------------------------------
+# Analysis, hand-computed
+
+
+def _run(config, crash, time_to_cross):
+    return {"config": config, "crash": crash, "time_to_cross": time_to_cross}
+
+
+def test_pareto_front_keeps_the_non_dominated_points_fastest_first():
+    points = [(10.0, 2.0), (9.0, 5.0), (11.0, 0.0), (12.0, 0.0), (9.5, 5.0), (10.0, 3.0)]
+    # (9, 5) fastest; (9.5, 5) is dominated by it; (10, 2) beats (10, 3); (11, 0) beats (12, 0).
+    assert crosswalk_pareto.pareto_front(points) == [1, 0, 2]
+    assert crosswalk_pareto.pareto_front([]) == []
+
+
+def test_fastest_safe_and_the_representative_when_none_is_safe():
+    runs = [_run(0, 0.0, 11.0), _run(1, 0.01, 8.0), _run(2, 0.0, 10.5), _run(3, 0.0, None)]
+    assert crosswalk_pareto.fastest_safe(runs)["config"] == 2
+    assert crosswalk_pareto.representative(runs) == (runs[2], True)
+    unsafe = [_run(0, 0.02, 9.0), _run(1, 0.01, 12.0), _run(2, 0.01, 11.0)]
+    assert crosswalk_pareto.fastest_safe(unsafe) is None
+    assert crosswalk_pareto.representative(unsafe) == (unsafe[2], False)
+
+
+def test_search_draws_the_papers_ranges_reproducibly():
+    a, b = crosswalk_pareto.sample_configs(50), crosswalk_pareto.sample_configs(50)
+    assert a == b
+    fractions = [c["exploration_fraction"] for c in a]
+    eps = [c["eps_end"] for c in a]
+    assert 0 <= min(fractions) and max(fractions) <= 0.9 and max(fractions) > 0.6
+    assert 0 <= min(eps) and max(eps) <= 0.1 and max(eps) > 0.06
+
+
+def test_collisions_settle_at_the_first_evaluation_after_which_they_stay_low():
+    samples = [20, 40, 60, 80, 100]
+    assert crosswalk_curves.settles_at(samples, [0.2, 0.0, 0.05, 0.01, 0.0]) == 80
+    assert crosswalk_curves.settles_at(samples, [0.0, 0.0, 0.0, 0.0, 0.02]) is None
+    assert crosswalk_curves.settles_at(samples, [0.0] * 5) == 20
+
+
+def test_claims_faster_safe_and_frontier_domination():
+    summary = {
+        "dqn": {"fastest_safe_time": 10.7},
+        "maxmin": {"fastest_safe_time": None},
+        "maxmin_correction": {"fastest_safe_time": 8.4},
+    }
+    holds, by = reproduce.faster_safe(summary, "maxmin_correction", "dqn")
+    assert holds and by == "+2.30 s"
+    assert reproduce.faster_safe(summary, "maxmin", "dqn")[0] is False
+    assert reproduce.faster_safe(summary, "maxmin_correction", "maxmin")[0] is True
+    front_a = [(8.0, 1.0), (9.0, 0.0)]
+    assert reproduce.dominated_share(front_a, [(8.5, 1.0), (10.0, 0.0)]) == 1.0
+    assert reproduce.dominated_share(front_a, [(7.0, 3.0), (10.0, 0.0)]) == 0.5
+
+
+def test_slice_history_is_the_constant_speed_drive_seen_through_the_occlusion():
+    params = cw.evaluation()
+    # Ego at x = 20 (frames at 11, 14, 17, 20). A pedestrian at (25, -3) is behind the
+    # obstacle (15..21.5 x -4.5..-1.5) from the fronts at 13 and 16, visible from 19 and 22.
+    h = np.asarray(policy_slices.slice_history(20.0, -3.0, params))
+    assert h.shape == (4, 22)
+    np.testing.assert_allclose(h[:, 0], np.array([11, 14, 17, 20]) / 37, rtol=1e-6)
+    np.testing.assert_allclose(h[:, 1], 6 / 8)
+    np.testing.assert_allclose(h[:, 2], np.array([-11, -11, -3, -3]) / 5, rtol=1e-6)
+    np.testing.assert_allclose(h[:, 3], 0.0)
+    np.testing.assert_allclose(h[:, 4:], np.tile([-11 / 5, 0.0], 9)[None].repeat(4, 0))
+    far_side = np.asarray(policy_slices.slice_history(20.0, 3.0, params))
+    np.testing.assert_allclose(far_side[:, 2], 3 / 5, rtol=1e-6)
+
+
+# --------------------------------------------------------------------------------------------
+# The whole pipeline (tiny preset)
+
+TINY = [sys.executable, "-m", "experiments.reproduce", "--preset", "tiny"]
+
+
+@pytest.fixture(scope="module")
+def reproduced(tmp_path_factory):
+    """Run A is killed once F1 has finished and F2 is under way, then rerun; run B is never
+    interrupted. Both share one compile cache (B then compiles nothing)."""
+    cache = tmp_path_factory.mktemp("cache")
+    a, b = tmp_path_factory.mktemp("interrupted"), tmp_path_factory.mktemp("uninterrupted")
+    args = lambda out: [*TINY, "--out", str(out), "--compile-cache", str(cache)]
+    proc = subprocess.Popen(args(a), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 900
+    while not (a / "pareto.json").exists():  # written after F2's first finished sweep
+        assert proc.poll() is None, proc.stderr.read().decode()[-3000:]
+        assert time.monotonic() < deadline, "reproduce did not reach F2"
+        time.sleep(0.1)
+    proc.kill()
+    proc.wait()
+    proc.stderr.close()
+    killed = {
+        "fisheries": (a / "fisheries.json").read_bytes(),
+        "pareto": json.loads((a / "pareto.json").read_text()),
+        "single_mtime": (a / "checkpoints" / "pareto_single_c0.npz").stat().st_mtime_ns,
+        "report_existed": (a / "report.md").exists(),
+    }
+    for out in (a, b):
+        done = subprocess.run(args(out), capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr[-3000:]
+    return a, b, killed
+
+
+def _numbers(report: str) -> str:
+    return report.split(reproduce.TIMING)[0]
+
+
+def test_a_killed_run_resumes_to_the_uninterrupted_report(reproduced):
+    a, b, killed = reproduced
+    assert not killed["report_existed"]
+    assert "single" in killed["pareto"]["methods"]
+    # Finished work is kept, not redone: F1's results and F2's single networks.
+    assert (a / "fisheries.json").read_bytes() == killed["fisheries"]
+    assert (a / "checkpoints" / "pareto_single_c0.npz").stat().st_mtime_ns == killed["single_mtime"]
+    report_a, report_b = (a / "report.md").read_text(), (b / "report.md").read_text()
+    assert _numbers(report_a) == _numbers(report_b)
+    for name in ("fisheries", "pareto", "curves", "slices", "budget"):
+        assert (a / f"{name}.json").exists() and (a / f"{name}.png").stat().st_size > 10_000
+
+
+def test_report_structure_and_sane_numbers(reproduced):
+    a, _, _ = reproduced
+    report = (a / "report.md").read_text()
+    for heading in ("## F1", "## F2", "## F3", "## F4", "## F5", reproduce.TIMING):
+        assert heading in report
+    for figure in ("fisheries.png", "pareto.png", "curves.png", "slices.png", "budget.png"):
+        assert f"]({figure})" in report
+    verdicts = re.findall(r"\| (holds|does not hold|not measurable) \|", report)
+    assert len(verdicts) >= 15
+    # The paper's numbers sit beside ours.
+    for paper in ("12.62", "13.89", "10.06", "8.38", "0.50 / 0.01"):
+        assert paper in report
+
+    pareto = json.loads((a / "pareto.json").read_text())
+    configs = pareto["settings"]["preset"]["configs"]
+    for method, entry in pareto["methods"].items():
+        assert len(entry["runs"]) == configs
+        for r in entry["runs"]:
+            rates = r["crash"] + r["success"] + r["timeout"]
+            assert rates == pytest.approx(1.0, abs=1e-5), method
+            assert r["time_to_cross"] is None or 0 < r["time_to_cross"] <= 50
+            assert {"seed", "exploration_fraction", "eps_end", "samples"} <= set(r)
+            assert 0 <= r["exploration_fraction"] <= 0.9 and 0 <= r["eps_end"] <= 0.1
+    budget = json.loads((a / "budget.json").read_text())
+    for method, c in budget["curves"].items():
+        assert c["budgets"] == budget["settings"]["preset"]["budgets"], method
+        assert all(0 <= m <= 1 for m in c["mean"]) and all(e >= 0 for e in c["stderr"])
+    correction = budget["results"]["maxmin_correction@6000"]
+    assert correction["single_samples"] + correction["correction_samples"] == 6000
+    slices = json.loads((a / "slices.json").read_text())
+    for m in slices["methods"].values():
+        grid = np.asarray(m["actions"])
+        assert grid.shape == (len(slices["ped_y"]), len(slices["ego_x"]))
+        assert set(np.unique(grid)) <= {0, 1, 2, 3}
+        assert sum(m["action_share"].values()) == pytest.approx(1.0)
+
+
+def test_every_saved_crosswalk_policy_reloads_and_renders(reproduced, tmp_path):
+    a, _, _ = reproduced
+    pareto = json.loads((a / "pareto.json").read_text())
+    for method, entry in pareto["methods"].items():
+        path = a / entry["runs"][0]["checkpoint"]
+        fuse = {"maxsum": "sum", "maxmin": "min"}.get(method)
+        policy = load_q(path, fuse)
+        expected = (4, 4) if method == "single" else (4, 22)
+        assert policy.q(jax.numpy.zeros(expected)).shape == (4,), method
+        assert policy.method == method
+    from experiments import crosswalk as cw_exp
+
+    path = a / pareto["methods"]["maxmin_correction"]["runs"][1]["checkpoint"]
+    cw_exp.main(["render", "--checkpoint", str(path), "--out", str(tmp_path)])
+    assert len(list(tmp_path.glob("episode_pareto_maxmin_correction_c1_eval_0.*"))) == 2
+    with pytest.raises(SystemExit):
+        cw_exp.main(["render", "--checkpoint", str(tmp_path / "missing.npz"), "--out", "x"])
