@@ -66,16 +66,18 @@ PRESETS = {
         "dqn": 32_000,
         "eval_every": 4_000,
     },
-    # For tests only (experiments.reproduce --preset tiny).
+    # For tests only (experiments.reproduce --preset tiny), with a coarse DP grid.
     "tiny": {
         "seeds": 2,
         "single": 4_000,
         "correction": 2_000,
         "dqn": 4_000,
         "eval_every": 2_000,
+        "dp_grid": 200,
     },
 }
 EPISODES = 100
+DP_GRID = 1000  # stock levels of the DP oracle (spec/fisheries.md)
 NUM_ENVS = 16
 LEARNED = ("max_sum", "max_sum_correction", "decomposed_dqn", "vdn", "dp_correction")
 
@@ -137,7 +139,8 @@ def figure(
         return payload
 
     # -- references: the DP optima of the 10-boat problem (aggregate model, grid 1000) -------
-    model10 = planning.build(params, 1000)
+    grid = preset.get("dp_grid", DP_GRID)
+    model10 = planning.build(params, grid)
     start = float(params.initial_population)
     stationary = planning.solve_stationary(model10)
     refs = {
@@ -256,7 +259,7 @@ def figure(
     learned("vdn", dqn.make_train(dqn_cfg, env, boats_vdn, params), hp_plain, preset["dqn"])
 
     # -- a correction on the DP Q-table of the local problem ----------------------------------
-    model1 = planning.build(local, 1000)
+    model1 = planning.build(local, grid)
     q_table = planning.q_table_fn(model1, planning.solve_stationary(model1).q)
     dp_prior = corrections.per_agent_q_lo(q_table, local_values)
     dp_corrected = corrections.corrected(dp_prior, delta_net, weight=1.0)

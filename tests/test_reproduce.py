@@ -8,6 +8,7 @@ import re
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -95,29 +96,40 @@ TINY = [sys.executable, "-m", "experiments.reproduce", "--preset", "tiny"]
 
 @pytest.fixture(scope="module")
 def reproduced(tmp_path_factory):
-    """Run A is killed once F1 has finished and F2 is under way, then rerun; run B is never
-    interrupted. Both share one compile cache (B then compiles nothing)."""
+    """Run A is killed once F1 has finished and F2 is under way, then started again; run B is
+    never interrupted. A and B run side by side (each compiles on its own core) and share one
+    compile cache, so A's second start compiles little."""
     cache = tmp_path_factory.mktemp("cache")
     a, b = tmp_path_factory.mktemp("interrupted"), tmp_path_factory.mktemp("uninterrupted")
     args = lambda out: [*TINY, "--out", str(out), "--compile-cache", str(cache)]
-    proc = subprocess.Popen(args(a), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    logs = []
+
+    def start(out):  # progress bars go to a file: a full pipe would stall the run
+        logs.append(open(out / f"log{len(logs)}.txt", "w"))  # noqa: SIM115
+        return subprocess.Popen(args(out), stdout=subprocess.DEVNULL, stderr=logs[-1])
+
+    def tail(proc_index):
+        return Path(logs[proc_index].name).read_text()[-3000:]
+
+    proc_a, proc_b = start(a), start(b)
     deadline = time.monotonic() + 900
     while not (a / "pareto.json").exists():  # written after F2's first finished sweep
-        assert proc.poll() is None, proc.stderr.read().decode()[-3000:]
+        assert proc_a.poll() is None, tail(0)
         assert time.monotonic() < deadline, "reproduce did not reach F2"
         time.sleep(0.1)
-    proc.kill()
-    proc.wait()
-    proc.stderr.close()
+    proc_a.kill()
+    proc_a.wait()
     killed = {
         "fisheries": (a / "fisheries.json").read_bytes(),
         "pareto": json.loads((a / "pareto.json").read_text()),
         "single_mtime": (a / "checkpoints" / "pareto_single_c0.npz").stat().st_mtime_ns,
         "report_existed": (a / "report.md").exists(),
     }
-    for out in (a, b):
-        done = subprocess.run(args(out), capture_output=True, text=True)
-        assert done.returncode == 0, done.stderr[-3000:]
+    proc_a = start(a)
+    for proc, index in ((proc_a, 2), (proc_b, 1)):
+        assert proc.wait(timeout=900) == 0, tail(index)
+    for log in logs:
+        log.close()
     return a, b, killed
 
 
