@@ -64,6 +64,7 @@ PRESETS = {
         "eval_every": 2_000,
         "episodes": 50,
         "learner": {"train_start": 500, "buffer_size": 8_000, "target_update": 1_000},
+        "num_envs": 4,  # one update per vector step: a smaller program to compile
     },
 }
 METHODS = ("maxmin", "maxmin_correction", "dqn", "vdn")
@@ -120,7 +121,7 @@ def run(out: Path, preset_name: str = "full") -> dict:
     def config(samples: int) -> dqn.DQNConfig:
         return dqn.crosswalk_config(
             samples,
-            num_envs=NUM_ENVS,
+            num_envs=preset.get("num_envs", NUM_ENVS),
             eval_every=preset["eval_every"],
             eval_episodes=preset["episodes"],
             **preset["learner"],
@@ -134,7 +135,7 @@ def run(out: Path, preset_name: str = "full") -> dict:
                 "preset": preset,
                 "preset_name": preset_name,
                 "schedules": SCHEDULES,
-                "num_envs": NUM_ENVS,
+                "num_envs": preset.get("num_envs", NUM_ENVS),
                 "evaluation": f"evaluation configuration, {preset['episodes']} episodes, greedy",
                 "machine": machine(),
             },

@@ -67,6 +67,7 @@ PRESETS = {
         "eval_every": 2_000,
         "episodes": 50,
         "learner": {"train_start": 500, "buffer_size": 8_000, "target_update": 1_000},
+        "num_envs": 4,  # one update per vector step: a smaller program to compile
     },
 }
 SEARCH = {"exploration_fraction": (0.0, 0.9), "eps_end": (0.0, 0.1)}  # the paper's ranges
@@ -108,7 +109,7 @@ def preset_for(name: str, configs: int | None = None) -> dict:
 def learner_config(preset: dict, samples: int) -> dqn.DQNConfig:
     return dqn.crosswalk_config(
         samples,
-        num_envs=NUM_ENVS,
+        num_envs=preset.get("num_envs", NUM_ENVS),
         eval_every=preset["eval_every"],
         eval_episodes=preset["episodes"],
         **preset["learner"],
@@ -228,7 +229,7 @@ def run(out: Path, preset_name: str = "full", configs: int | None = None) -> dic
                 "preset_name": preset_name,
                 "search": {k: list(v) for k, v in SEARCH.items()},
                 "search_seed": SEARCH_SEED,
-                "num_envs": NUM_ENVS,
+                "num_envs": preset.get("num_envs", NUM_ENVS),
                 "evaluation": f"evaluation configuration, {preset['episodes']} episodes, greedy",
                 "correction_weight": cm.CORRECTION_WEIGHT,
                 "machine": machine(),

@@ -74,6 +74,7 @@ PRESETS = {
         "dqn": 4_000,
         "eval_every": 2_000,
         "dp_grid": 200,
+        "num_envs": 4,  # one update per vector step: a smaller program to compile
     },
 }
 EPISODES = 100
@@ -129,7 +130,7 @@ def figure(
             "settings": {
                 "preset": preset,
                 "episodes": EPISODES,
-                "num_envs": NUM_ENVS,
+                "num_envs": num_envs,
                 "hparams": dataclasses.asdict(dqn.FISHERIES_HPARAMS),
                 "hidden": list(dqn.FISHERIES_HIDDEN),
                 "machine": machine(),
@@ -140,6 +141,7 @@ def figure(
 
     # -- references: the DP optima of the 10-boat problem (aggregate model, grid 1000) -------
     grid = preset.get("dp_grid", DP_GRID)
+    num_envs = preset.get("num_envs", NUM_ENVS)
     model10 = planning.build(params, grid)
     start = float(params.initial_population)
     stationary = planning.solve_stationary(model10)
@@ -171,7 +173,7 @@ def figure(
 
     single_q, _ = single_boat_network(local)
     single_cfg = dqn.fisheries_config(
-        preset["single"], num_envs=NUM_ENVS, eval_every=preset["eval_every"]
+        preset["single"], num_envs=num_envs, eval_every=preset["eval_every"]
     )
     single_trainer = dqn.make_train(single_cfg, Fisheries(), single_q, local)
     single_params, single_wall = [], 0.0
@@ -214,10 +216,10 @@ def figure(
     per_boat = per_agent_qmodel(obs0, n, n_actions, dqn.FISHERIES_HIDDEN)
     delta_net = per_agent_qmodel(obs0, n, n_actions, dqn.FISHERIES_HIDDEN, zero_head=True)
     correction_cfg = dqn.fisheries_config(
-        preset["correction"], num_envs=NUM_ENVS, eval_every=preset["eval_every"]
+        preset["correction"], num_envs=num_envs, eval_every=preset["eval_every"]
     )
     dqn_cfg = dqn.fisheries_config(
-        preset["dqn"], num_envs=NUM_ENVS, eval_every=preset["eval_every"]
+        preset["dqn"], num_envs=num_envs, eval_every=preset["eval_every"]
     )
 
     def learned(name, trainer, hparams, samples, extra_wall=0.0):
