@@ -33,7 +33,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from dcjax import checkpoint, dqn, sweep  # noqa: E402
+from dcjax import checkpoint, sweep  # noqa: E402
 from envs_jax import crosswalk as cw  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
 from experiments.common import machine, write_json  # noqa: E402
@@ -74,7 +74,6 @@ SCHEDULES = {  # (exploration fraction, final epsilon): the paper's best
     "dqn": (0.5, 0.01),
     "vdn": (0.5, 0.01),
 }
-NUM_ENVS = 16
 
 
 def preset_for(name: str) -> dict:
@@ -118,15 +117,6 @@ def run(out: Path, preset_name: str = "full") -> dict:
     settings = [{"seed": s} for s in seeds]
     eval_params = cw.evaluation()
 
-    def config(samples: int) -> dqn.DQNConfig:
-        return dqn.crosswalk_config(
-            samples,
-            num_envs=preset.get("num_envs", NUM_ENVS),
-            eval_every=preset["eval_every"],
-            eval_episodes=preset["episodes"],
-            **preset["learner"],
-        )
-
     def save():
         payload = {
             "results": results,
@@ -135,7 +125,7 @@ def run(out: Path, preset_name: str = "full") -> dict:
                 "preset": preset,
                 "preset_name": preset_name,
                 "schedules": SCHEDULES,
-                "num_envs": preset.get("num_envs", NUM_ENVS),
+                "num_envs": preset.get("num_envs", cm.NUM_ENVS),
                 "evaluation": f"evaluation configuration, {preset['episodes']} episodes, greedy",
                 "machine": machine(),
             },
@@ -185,7 +175,7 @@ def run(out: Path, preset_name: str = "full") -> dict:
         per_seed = [
             {
                 "seed": s,
-                **{k: float(m[f"eval_rate_{k}"][i, -1]) for k in ("crash", "success", "timeout")},
+                **{k: float(m[f"eval_rate_{k}"][i, -1]) for k in cm.OUTCOMES},
                 "time_to_cross": time_to_cross(float(m["eval_length_success"][i, -1]), eval_params),
                 "checkpoint": paths[i],
             }
@@ -196,7 +186,7 @@ def run(out: Path, preset_name: str = "full") -> dict:
     # -- the single networks, each budget once -----------------------------------------------
     singles = results.setdefault("single", {})
     needed = single_budgets(preset)
-    single_trainer = cm.trainer("single", config(max(needed)))
+    single_trainer = cm.trainer("single", cm.learner_config(preset, max(needed)))
     for b in needed:
         if str(b) not in singles:
             _, wall, paths = sweep_budget("single", single_trainer, b, SCHEDULES["single"])
@@ -237,7 +227,9 @@ def run(out: Path, preset_name: str = "full") -> dict:
         if name in results:
             continue
         lo = single_params(b - c)
-        correction_trainer = correction_trainer or cm.trainer("maxmin_correction", config(c), lo[0])
+        correction_trainer = correction_trainer or cm.trainer(
+            "maxmin_correction", cm.learner_config(preset, c), lo[0]
+        )
         frozen = [{"lo_checkpoint": Path(p).name} for p in singles[str(b - c)]["checkpoints"]]
         result, wall, paths = sweep_budget(
             "maxmin_correction", correction_trainer, c, SCHEDULES["maxmin_correction"], lo, frozen
@@ -261,7 +253,9 @@ def run(out: Path, preset_name: str = "full") -> dict:
             name = f"{method}@{b}"
             if name in results:
                 continue
-            trainer = trainer or cm.trainer(method, config(max(preset["budgets"])))
+            trainer = trainer or cm.trainer(
+                method, cm.learner_config(preset, max(preset["budgets"]))
+            )
             result, wall, paths = sweep_budget(method, trainer, b, SCHEDULES[method])
             results[name] = learned_record(result, b, wall, paths, schedule=SCHEDULES[method])
             save()
@@ -277,12 +271,11 @@ def curves(results: dict, preset: dict) -> dict:
     for method in METHODS:
         rows = [results.get(f"{method}@{b}") for b in preset["budgets"]]
         done = [r for r in rows if r is not None]
+        success = [_stats([p["success"] for p in r["per_seed"]]) for r in done]
         out[method] = {
             "budgets": [r["samples"] for r in done],
-            **{
-                k: [_stats([p[key] for p in r["per_seed"]])[k] for r in done]
-                for key, k in (("success", "mean"), ("success", "stderr"))
-            },
+            "mean": [st["mean"] for st in success],
+            "stderr": [st["stderr"] for st in success],
             "crash_mean": [_stats([p["crash"] for p in r["per_seed"]])["mean"] for r in done],
         }
     return out

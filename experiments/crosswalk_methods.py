@@ -23,7 +23,6 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from dcjax import checkpoint, corrections, dqn, vdn
 from dcjax.evaluate import make_evaluator
@@ -34,6 +33,8 @@ from experiments.crosswalk import HISTORY, crossing_metrics, network_for
 
 FUSIONS = {"maxsum": "sum", "maxmin": "min"}
 CORRECTION_WEIGHT = 0.1  # w of the released experiments
+OUTCOMES = ("crash", "success", "timeout")  # every episode ends in exactly one
+NUM_ENVS = 16
 TRAINED = ("dqn", "single", "maxsum_correction", "maxmin_correction", "vdn")
 LABELS = {
     "dqn": "DQN",
@@ -117,17 +118,23 @@ def trainer(method: str, config: dqn.DQNConfig, lo_example: Any = None) -> dqn.T
     return dqn.make_train(config, history_env(), qmodel, train_p, eval_p)
 
 
+def learner_config(preset: dict, samples: int) -> dqn.DQNConfig:
+    """The crosswalk learner of an experiment preset (its evaluation cadence and episodes,
+    its number of environments and any learner overrides) for a run of ``samples``."""
+    return dqn.crosswalk_config(
+        samples,
+        num_envs=preset.get("num_envs", NUM_ENVS),
+        eval_every=preset["eval_every"],
+        eval_episodes=preset["episodes"],
+        **preset["learner"],
+    )
+
+
 def hparams(fraction: float, eps_end: float, lo: Any = None, **kw) -> dqn.HParams:
     """The crosswalk hyperparameters (Adam 1e-4) with a given exploration schedule; ``lo``:
     the frozen single network a correction run corrects."""
     q = None if lo is None else {"w": CORRECTION_WEIGHT, "lo": lo}
     return dqn.HParams(lr=1e-4, exploration_fraction=fraction, eps_end=eps_end, q=q, **kw)
-
-
-def unravel_runs(result, trainer_: dqn.Trainer) -> list:
-    """The parameter tree of every run of a finished sweep."""
-    flat = np.asarray(result.state.params)
-    return [trainer_.unravel(jnp.asarray(f)) for f in flat]
 
 
 # --------------------------------------------------------------------------------------------

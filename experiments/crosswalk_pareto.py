@@ -32,7 +32,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from dcjax import checkpoint, dqn, sweep  # noqa: E402
+from dcjax import checkpoint, sweep  # noqa: E402
 from envs_jax import crosswalk as cw  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
 from experiments.common import machine, positive_int, write_json  # noqa: E402
@@ -72,7 +72,6 @@ PRESETS = {
 }
 SEARCH = {"exploration_fraction": (0.0, 0.9), "eps_end": (0.0, 0.1)}  # the paper's ranges
 SEARCH_SEED = 0
-NUM_ENVS = 16
 # Order of training: the single network first (the decompositions and corrections need it).
 ORDER = ("single", "maxsum", "maxmin", "maxsum_correction", "maxmin_correction", "dqn")
 PAPER_FASTEST_SAFE = {
@@ -106,31 +105,17 @@ def preset_for(name: str, configs: int | None = None) -> dict:
     return preset
 
 
-def learner_config(preset: dict, samples: int) -> dqn.DQNConfig:
-    return dqn.crosswalk_config(
-        samples,
-        num_envs=preset.get("num_envs", NUM_ENVS),
-        eval_every=preset["eval_every"],
-        eval_episodes=preset["episodes"],
-        **preset["learner"],
-    )
-
-
 def _curve(metrics: dict, i: int) -> dict:
     return {
         "samples": [int(s) for s in metrics["samples"][i]],
-        **{k: [float(v) for v in metrics[f"eval_rate_{k}"][i]] for k in cw_outcomes()},
+        **{k: [float(v) for v in metrics[f"eval_rate_{k}"][i]] for k in cm.OUTCOMES},
     }
-
-
-def cw_outcomes() -> tuple[str, ...]:
-    return ("crash", "success", "timeout")
 
 
 def _final(metrics: dict, i: int) -> dict:
     params = cw.evaluation()
     return {
-        **{k: float(metrics[f"eval_rate_{k}"][i, -1]) for k in cw_outcomes()},
+        **{k: float(metrics[f"eval_rate_{k}"][i, -1]) for k in cm.OUTCOMES},
         "time_to_cross": time_to_cross(float(metrics["eval_length_success"][i, -1]), params),
     }
 
@@ -229,7 +214,7 @@ def run(out: Path, preset_name: str = "full", configs: int | None = None) -> dic
                 "preset_name": preset_name,
                 "search": {k: list(v) for k, v in SEARCH.items()},
                 "search_seed": SEARCH_SEED,
-                "num_envs": preset.get("num_envs", NUM_ENVS),
+                "num_envs": preset.get("num_envs", cm.NUM_ENVS),
                 "evaluation": f"evaluation configuration, {preset['episodes']} episodes, greedy",
                 "correction_weight": cm.CORRECTION_WEIGHT,
                 "machine": machine(),
@@ -239,7 +224,7 @@ def run(out: Path, preset_name: str = "full", configs: int | None = None) -> dic
         return payload
 
     def train(method: str, samples: int, lo: list | None = None, extra: list | None = None):
-        config = learner_config(preset, samples)
+        config = cm.learner_config(preset, samples)
         trainer = cm.trainer(method, config, None if lo is None else lo[0])
         hp = sweep.stack(
             [
