@@ -35,8 +35,9 @@ _U32 = jnp.uint32
 _GOLDEN = np.uint32(0x9E3779B9)
 _INVERSION_TERMS = 48  # mean < 10: P(X >= 48) < 1e-17, far below float32 resolution
 _SMALL_MEAN = 10.0
-_FULL_WIDTH_ATTEMPTS = 4  # unrolled; each rejects with probability about 0.12
-_STRAGGLER_BUFFER = 64
+_FULL_WIDTH_ATTEMPTS = 4  # unrolled in the slow-path buffer; each rejects about 12% of the time
+_MIN_BUFFER = 64
+_BUFFER_DIVISOR = 6
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
@@ -136,78 +137,100 @@ def binomial_log_pmf(k: jax.Array, n: jax.Array, p: jax.Array) -> jax.Array:
 
 
 # --------------------------------------------------------------------------------------------
-# The rejection driver: squeeze for all lanes, full attempts for a compacted remainder
+# The rejection driver: a cheap squeeze for all lanes, the full test for a compacted remainder
+
+
+def _buffer_size(lanes: int) -> int:
+    """Lanes of the slow-path buffer: about twice the expected share that needs it."""
+    return lanes if lanes <= 4 * _MIN_BUFFER else max(_MIN_BUFFER, lanes // _BUFFER_DIVISOR)
 
 
 def _rejection_driver(
     consts: dict[str, jax.Array],
     seed0: jax.Array,
     seed1: jax.Array,
-    attempt: Callable[[dict, jax.Array, jax.Array], tuple[jax.Array, jax.Array]],
+    propose: Callable[[dict, jax.Array, jax.Array], tuple[jax.Array, jax.Array]],
+    accept: Callable[[dict, jax.Array, jax.Array, jax.Array], jax.Array],
     invert: Callable[[dict, jax.Array], jax.Array],
 ) -> jax.Array:
     """Run a transformed-rejection sampler over flat lanes.
 
-    ``attempt(consts, u, v) -> (k, accepted)``: one proposal and its acceptance test.
-    ``invert(consts, u) -> k``: the inversion sampler for lanes with ``consts["small"]``.
-    All arrays are flat ``(lanes,)``. Returns the sample per lane (float32, integer-valued).
+    ``propose(consts, u, v) -> (k, squeezed)``: one proposal and its cheap squeeze test.
+    ``accept(consts, k, u, v) -> accepted``: the full acceptance test of that proposal
+    (``squeezed`` implies ``accepted``). ``invert(consts, u) -> k``: the inversion sampler for
+    lanes with ``consts["small"]``. All arrays are flat ``(lanes,)``. Returns the sample per
+    lane (float32, integer-valued).
 
     Attempt j of a lane always uses the uniforms of counters (2j, 2j + 1), so the result of a
-    lane does not depend on how the lanes were batched. The first attempts run unrolled over
-    every lane (XLA's CPU while loops are slow); a loop runs only in the rare call where some
-    lane was rejected every time, and the inversion only in a call that has small means.
+    lane does not depend on how the lanes were batched. Every lane runs attempt 0's proposal
+    and squeeze (about 86% stop there). The rest, and the small-mean lanes, are compacted into
+    a buffer of about a sixth of the lanes, where the full tests of the first attempts run
+    unrolled (XLA's CPU while loops are slow) and a loop finishes the rare lane rejected every
+    time; a further round runs only if more lanes than the buffer holds need it.
     """
+    lanes = seed0.shape[0]
     small = consts["small"]
-    # All first attempts at once, on a trailing attempt axis: one kernel to compile, not four.
+    value, squeezed = propose(consts, _uniform(seed0, seed1, 0), _uniform(seed0, seed1, 1))
+    pending = ~squeezed | small
+    size = _buffer_size(lanes)
     counters = 2 * jnp.arange(_FULL_WIDTH_ATTEMPTS, dtype=jnp.uint32)
-    wide = jax.tree.map(lambda c: c[:, None], consts)
-    s0, s1 = seed0[:, None], seed1[:, None]
-    k, ok = attempt(wide, _uniform(s0, s1, counters), _uniform(s0, s1, counters + 1))
-    first = jnp.argmax(ok, axis=1)
-    value = jnp.take_along_axis(k, first[:, None], axis=1)[:, 0]
-    done = small | jnp.any(ok, axis=1)
 
-    # Lanes rejected every time (about 2e-4 each): finish them in a small buffer, in the rare
-    # call that has any (a full-width loop would cost far more on the CPU).
-    def finish(value_done):
-        def round_body(c):
-            value, done = c
-            (idx,) = jnp.nonzero(~done, size=_STRAGGLER_BUFFER, fill_value=0)
-            valid = jnp.arange(_STRAGGLER_BUFFER) < jnp.sum(~done)
-            sub = jax.tree.map(lambda x: x[idx], consts)
-            s0, s1 = seed0[idx], seed1[idx]
+    def settle(sub, s0, s1, valid):
+        """The sample of every buffered lane: rejection for most, inversion for small ones.
+        Padding lanes (``~valid``) count as accepted at once: their results are dropped."""
+        wide = jax.tree.map(lambda c: c[:, None], sub)
+        s0w, s1w = s0[:, None], s1[:, None]
+        u, v = _uniform(s0w, s1w, counters), _uniform(s0w, s1w, counters + 1)
+        k, _ = propose(wide, u, v)
+        ok = accept(wide, k, u, v) | wide["small"]
+        first = jnp.argmax(ok, axis=1)
+        k_sub = jnp.take_along_axis(k, first[:, None], axis=1)[:, 0]
+        done = jnp.any(ok, axis=1) | ~valid
 
-            def body(cc):
-                j, k, settled = cc
-                k_new, ok = attempt(sub, _uniform(s0, s1, 2 * j), _uniform(s0, s1, 2 * j + 1))
-                return j + 1, jnp.where(ok & ~settled, k_new, k), settled | ok
+        def body(c):  # rejected in every unrolled attempt: about 2e-4 of the buffered lanes
+            j, k_sub, done = c
+            u, v = _uniform(s0, s1, 2 * j), _uniform(s0, s1, 2 * j + 1)
+            k_new, _ = propose(sub, u, v)
+            ok = accept(sub, k_new, u, v)
+            return j + 1, jnp.where(ok & ~done, k_new, k_sub), done | ok
 
-            start = (jnp.uint32(_FULL_WIDTH_ATTEMPTS), value[idx], ~valid)
-            _, k_sub, _ = jax.lax.while_loop(lambda cc: ~jnp.all(cc[2]), body, start)
-            target = jnp.where(valid, idx, value.shape[0])  # padding writes are dropped
-            return value.at[target].set(k_sub, mode="drop"), done.at[target].set(True, mode="drop")
+        start = (jnp.uint32(_FULL_WIDTH_ATTEMPTS), k_sub, done)
+        _, k_sub, _ = jax.lax.while_loop(lambda c: ~jnp.all(c[2]), body, start)
+        small = sub["small"] & valid
+        return jax.lax.cond(
+            jnp.any(small),
+            lambda k: jnp.where(small, invert(sub, _uniform(s0, s1, 0)), k),
+            lambda k: k,
+            k_sub,
+        )
 
-        return jax.lax.while_loop(lambda c: ~jnp.all(c[1]), round_body, value_done)
+    def round_body(c):
+        value, pending = c
+        (idx,) = jnp.nonzero(pending, size=size, fill_value=0)
+        valid = jnp.arange(size) < jnp.sum(pending)
+        sub = jax.tree.map(lambda x: x[idx], consts)
+        k_sub = settle(sub, seed0[idx], seed1[idx], valid)
+        target = jnp.where(valid, idx, lanes)  # padding writes are dropped
+        return value.at[target].set(k_sub, mode="drop"), pending.at[target].set(False, mode="drop")
 
-    value, done = jax.lax.cond(jnp.all(done), lambda c: c, finish, (value, done))
-    return jax.lax.cond(
-        jnp.any(small),
-        lambda v: jnp.where(small, invert(consts, _uniform(seed0, seed1, 0)), v),
-        lambda v: v,
-        value,
-    )
+    value, _ = jax.lax.while_loop(lambda c: jnp.any(c[1]), round_body, (value, pending))
+    return value
 
 
-def _inversion(p0: jax.Array, log_ratio_terms: Callable[[jax.Array], jax.Array], u) -> jax.Array:
+def _inversion(p0: jax.Array, ratios: jax.Array, u: jax.Array) -> jax.Array:
     """Smallest k with CDF(k) >= u over ``_INVERSION_TERMS`` terms, without a loop.
 
-    ``p0`` = P(K = 0); ``log_ratio_terms(k)`` = log P(K = k) - log P(K = 0) for the trailing
-    axis k = 0.._INVERSION_TERMS-1 (broadcast against a new last axis of ``p0``).
+    ``p0`` = P(K = 0); ``ratios[..., j]`` = P(K = j + 1) / P(K = j) for j < _INVERSION_TERMS - 1
+    (a recurrence: no lgamma, which costs more than the rest of the inversion together).
     """
-    k = jnp.arange(_INVERSION_TERMS, dtype=jnp.float32)
-    pmf = p0[..., None] * jnp.exp(log_ratio_terms(k))
+    pmf = p0[..., None] * jnp.concatenate(
+        [jnp.ones_like(p0)[..., None], jnp.cumprod(ratios, axis=-1)], axis=-1
+    )
     cdf = jnp.cumsum(pmf, axis=-1)
     return jnp.sum(cdf < u[..., None], axis=-1).astype(jnp.float32)
+
+
+_TERMS = np.arange(_INVERSION_TERMS - 1, dtype=np.float32)  # j = 0 .. 46
 
 
 # --------------------------------------------------------------------------------------------
@@ -216,38 +239,35 @@ def _inversion(p0: jax.Array, log_ratio_terms: Callable[[jax.Array], jax.Array],
 
 def _poisson_flat(seed0, seed1, lam):
     lam = lam.astype(jnp.float32)
-    slam = jnp.sqrt(lam)
-    b = 0.931 + 2.53 * slam
-    a = -0.059 + 0.02483 * b
+    b = 0.931 + 2.53 * jnp.sqrt(lam)
     consts = {
         "lam": lam,
-        "a": a,
+        "a": -0.059 + 0.02483 * b,
         "b": b,
         "vr": 0.9277 - 3.6224 / (b - 2.0),
-        "log_inv_alpha": jnp.log(1.1239 + 1.1328 / (b - 3.4)),
         "small": lam < _SMALL_MEAN,
     }
 
-    def attempt(c, u01, v):
+    def propose(c, u01, v):
         u = u01 - 0.5
         us = 0.5 - jnp.abs(u)
         k = jnp.floor((2.0 * c["a"] / us + c["b"]) * u + c["lam"] + 0.43)
-        squeeze = (us >= 0.07) & (v <= c["vr"]) & (k >= 0)
+        return k, (us >= 0.07) & (v <= c["vr"]) & (k >= 0)
+
+    def accept(c, k, u01, v):
+        us = 0.5 - jnp.abs(u01 - 0.5)
         reject = (k < 0) | ((us < 0.013) & (v > us))
-        lhs = jnp.log(v) + c["log_inv_alpha"] - jnp.log(c["a"] / (us * us) + c["b"])
-        full = squeeze | (~reject & (lhs <= poisson_log_pmf(jnp.maximum(k, 0.0), c["lam"])))
-        return k, full
+        log_inv_alpha = jnp.log(1.1239 + 1.1328 / (c["b"] - 3.4))
+        lhs = jnp.log(v) + log_inv_alpha - jnp.log(c["a"] / (us * us) + c["b"])
+        squeezed = (us >= 0.07) & (v <= c["vr"]) & (k >= 0)
+        return squeezed | (~reject & (lhs <= poisson_log_pmf(jnp.maximum(k, 0.0), c["lam"])))
 
     def invert(c, u):
-        lam_c = jnp.minimum(c["lam"], _SMALL_MEAN)[..., None]
-        log_lam = jnp.log(jnp.maximum(lam_c, 1e-30))
-        terms = lambda k: (
-            jnp.where(lam_c > 0, k * log_lam, jnp.where(k == 0, 0.0, -jnp.inf))
-            - (jax.lax.lgamma(k + 1.0))
-        )
-        return _inversion(jnp.exp(-lam_c[..., 0]), terms, u)
+        lam_c = jnp.minimum(c["lam"], _SMALL_MEAN)
+        ratios = lam_c[..., None] / (jnp.asarray(_TERMS) + 1.0)
+        return _inversion(jnp.exp(-lam_c), ratios, u)
 
-    return _rejection_driver(consts, seed0, seed1, attempt, invert)
+    return _rejection_driver(consts, seed0, seed1, propose, accept, invert)
 
 
 # --------------------------------------------------------------------------------------------
@@ -260,10 +280,8 @@ def _binomial_flat(seed0, seed1, n, p):
     flip = p > 0.5
     pp = jnp.where(flip, 1.0 - p, p)  # BTRS and the inversion both want p <= 1/2
     pp_safe = jnp.clip(pp, 1e-12, 0.5)
-    q = 1.0 - pp_safe
-    spq = jnp.sqrt(n * pp_safe * q)
+    spq = jnp.sqrt(n * pp_safe * (1.0 - pp_safe))
     b = 1.15 + 2.53 * spq
-    m = jnp.floor((n + 1.0) * pp_safe)
     consts = {
         "n": n,
         "p": pp_safe,
@@ -271,37 +289,36 @@ def _binomial_flat(seed0, seed1, n, p):
         "b": b,
         "c": n * pp_safe + 0.5,
         "vr": 0.92 - 4.2 / b,
-        "log_alpha": jnp.log((2.83 + 5.1 / b) * spq),
-        "log_pmf_mode": binomial_log_pmf(m, n, pp_safe),
         "small": (n * pp_safe < _SMALL_MEAN) | (pp <= 0.0),
     }
 
-    def attempt(c, u01, v):
+    def propose(c, u01, v):
         u = u01 - 0.5
         us = 0.5 - jnp.abs(u)
         k = jnp.floor((2.0 * c["a"] / us + c["b"]) * u + c["c"])
-        inside = (k >= 0) & (k <= c["n"])
-        squeeze = inside & (us >= 0.07) & (v <= c["vr"])
-        lhs = jnp.log(v) + c["log_alpha"] - jnp.log(c["a"] / (us * us) + c["b"])
-        k_safe = jnp.clip(k, 0.0, c["n"])
-        rhs = binomial_log_pmf(k_safe, c["n"], c["p"]) - c["log_pmf_mode"]
-        full = squeeze | (inside & (lhs <= rhs))
-        return k, full
+        return k, (k >= 0) & (k <= c["n"]) & (us >= 0.07) & (v <= c["vr"])
+
+    def accept(c, k, u01, v):
+        # Only buffered lanes come here, so the mode's log-probability is computed for them only.
+        n, p = c["n"], c["p"]
+        us = 0.5 - jnp.abs(u01 - 0.5)
+        inside = (k >= 0) & (k <= n)
+        squeezed = inside & (us >= 0.07) & (v <= c["vr"])
+        log_alpha = jnp.log((2.83 + 5.1 / c["b"]) * jnp.sqrt(n * p * (1.0 - p)))
+        lhs = jnp.log(v) + log_alpha - jnp.log(c["a"] / (us * us) + c["b"])
+        mode = jnp.floor((n + 1.0) * p)
+        rhs = binomial_log_pmf(jnp.clip(k, 0.0, n), n, p) - binomial_log_pmf(mode, n, p)
+        return squeezed | (inside & (lhs <= rhs))
 
     def invert(c, u):
-        n_c, p_c = c["n"][..., None], c["p"][..., None]
-        log_odds = jnp.log(p_c) - jnp.log1p(-p_c)
-        # log C(n, k) via lgamma is accurate here: only k < 48 and means below 10 come this way.
-        log_choose = lambda k: (
-            jax.lax.lgamma(n_c + 1.0)
-            - jax.lax.lgamma(k + 1.0)
-            - jax.lax.lgamma(jnp.maximum(n_c - k, 0.0) + 1.0)
-        )
-        terms = lambda k: jnp.where(k <= n_c, log_choose(k) + k * log_odds, -jnp.inf)
-        p0 = jnp.exp(n_c[..., 0] * jnp.log1p(-p_c[..., 0]))
-        return jnp.minimum(_inversion(p0, terms, u), n_c[..., 0])
+        n_c, p_c = c["n"], c["p"]
+        j = jnp.asarray(_TERMS)
+        odds = (p_c / (1.0 - p_c))[..., None]
+        ratios = jnp.maximum(n_c[..., None] - j, 0.0) / (j + 1.0) * odds
+        p0 = jnp.exp(n_c * jnp.log1p(-p_c))
+        return jnp.minimum(_inversion(p0, ratios, u), n_c)
 
-    k = _rejection_driver(consts, seed0, seed1, attempt, invert)
+    k = _rejection_driver(consts, seed0, seed1, propose, accept, invert)
     k = jnp.where(pp <= 0.0, 0.0, k)
     return jnp.where(flip, n - k, k)
 
@@ -421,10 +438,14 @@ def multinomial_equal(
     if bins == 1:
         return total.reshape(1)
 
+    words = _key_words(key)  # one threefry call; draw i hashes (words, i), not fold_in
+
     def draw(remaining, i):
         p = 1.0 / (bins - i).astype(jnp.float32)
-        k = binomial(jax.random.fold_in(key, i), remaining, p, sampler)
-        return remaining - k, k
+        i = i.astype(_U32)
+        words_i = jnp.stack([_triple32(words[:, 0] ^ _triple32(i + _GOLDEN)), words[:, 1] + i], 1)
+        k = _BATCHED["binomial", sampler](words_i, remaining.reshape(1, 1), p.reshape(1, 1))
+        return remaining - k.reshape(()).astype(jnp.int32), k.reshape(()).astype(jnp.int32)
 
     last, counts = jax.lax.scan(draw, total, jnp.arange(bins - 1))
     return jnp.concatenate([counts, last.reshape(1)])
