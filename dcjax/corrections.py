@@ -50,16 +50,17 @@ def corrected(
     """The corrected Q-model: trainable parameters are ``delta``'s only.
 
     ``form``: "additive", "multiplicative", or any differentiable ``f(obs, q_lo, delta, w)``.
-    ``regularization`` = lambda adds ``lambda * mean(delta^2)`` to the loss.
-    ``hyper``: ``{"w": weight}`` (sweepable). With ``lo_params`` (a pytree), ``q_lo`` is
-    called as ``q_lo(obs, lo)`` and ``hyper`` is ``{"w": weight, "lo": lo_params}``: each run
-    of a sweep can then correct its own frozen network (stacked into ``HParams.q``), still
-    without gradients or optimizer state for it.
+    ``regularization`` = lambda > 0 adds ``lambda * mean(delta^2)`` to the loss; lambda is then
+    ``hyper["lam"]``, sweepable like ``w`` (a sweep may include 0).
+    ``hyper``: ``{"w": weight}`` (sweepable), plus ``"lam"`` when regularised. With
+    ``lo_params`` (a pytree), ``q_lo`` is called as ``q_lo(obs, lo)`` and ``hyper`` also has
+    ``"lo": lo_params``: each run of a sweep can then correct its own frozen network (stacked
+    into ``HParams.q``), still without gradients or optimizer state for it.
     """
     combine = FORMS.get(form) if isinstance(form, str) else form
     if combine is None:
         raise ValueError(f"invalid form={form!r}: one of {sorted(FORMS)} or a callable")
-    if regularization < 0:
+    if not regularization >= 0:
         raise ValueError(f"invalid regularization={regularization}: must be >= 0")
 
     def frozen(obs, hyper):
@@ -73,11 +74,16 @@ def corrected(
         return combine(obs, frozen(obs, hyper), delta.apply(params, obs, None), w)
 
     penalty = None
+    hyper: dict[str, Any] = {"w": float(weight)}
     if regularization > 0:
-        penalty = lambda params, obs, hyper: (
-            regularization * jnp.mean(delta.apply(params, obs, None) ** 2)
-        )
-    hyper = {"w": float(weight)} if lo_params is None else {"w": float(weight), "lo": lo_params}
+        hyper["lam"] = float(regularization)
+
+        def penalty(params, obs, hyper):
+            lam = regularization if hyper is None else hyper["lam"]
+            return lam * jnp.mean(delta.apply(params, obs, None) ** 2)
+
+    if lo_params is not None:
+        hyper["lo"] = lo_params
     return QModel(init=delta.init, apply=apply, hyper=hyper, mix=delta.mix, penalty=penalty)
 
 

@@ -126,6 +126,15 @@ class SweepResult:
     def final(self, name: str) -> np.ndarray:
         return self.metrics[name][:, -1]
 
+    def select(self, runs: list[int]) -> SweepResult:
+        """The result of some runs only (in that order), e.g. one method of a joint sweep."""
+        idx = np.asarray(runs, dtype=np.int64)
+        return dataclasses.replace(
+            self,
+            state=jax.tree.map(lambda x: x[idx], self.state),
+            metrics={k: v[idx] for k, v in self.metrics.items()},
+        )
+
 
 def train(
     trainer: Trainer, keys: jax.Array, hparams: HParams, mode: str = "map"

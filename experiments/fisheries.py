@@ -10,6 +10,13 @@ single-boat Q-network (the local problem of the decomposition) trained by DQN wi
 fisheries hyperparameters, one run per seed (and per learning rate with several ``--lr``), all
 in one program. Writes ``DIR/single.json`` (per-seed scores on the local problem, mean and
 standard error, the local problem's DP optimum) and ``DIR/checkpoints/``.
+
+``python -m experiments.fisheries regularization --out DIR [--quick] [--lambdas ...]``: chooses
+lambda of the regularised max-sum correction of F1 on held-out seeds (100-104), one sweep over
+lambda x seeds. Writes ``DIR/fisheries_regularization.json``.
+
+``python -m experiments.fisheries figure [--quick] --out DIR``: figure F1
+(``experiments/fisheries_f1.py``).
 """
 
 from __future__ import annotations
@@ -248,7 +255,30 @@ def main(argv=None) -> None:
     f.add_argument("--quick", action="store_true", help="2 seeds, budgets / 5 (minutes)")
     f.add_argument("--seeds", type=positive_int, default=None, help="default: 5 (quick: 2)")
     f.add_argument("--out", type=Path, required=True)
+    r = sub.add_parser(
+        "regularization",
+        help="choose lambda of the regularised correction on held-out seeds (100-104)",
+    )
+    r.add_argument("--quick", action="store_true", help="the quick preset's budgets")
+    r.add_argument("--lambdas", type=float, nargs="+", default=None)
+    r.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
+    if args.command == "regularization":
+        from experiments.fisheries_f1 import LAMBDAS, select_regularization
+
+        lambdas = tuple(args.lambdas or LAMBDAS)
+        if min(lambdas) < 0:
+            parser.error("--lambdas: every value must be >= 0")
+        payload = select_regularization(
+            args.out, "quick" if args.quick else "full", lambdas=lambdas
+        )
+        for lam, row in payload["by_lambda"].items():
+            print(
+                f"lambda {lam:>6}: mean {row['mean']:.3f} +- {row['stderr']:.3f}  seeds "
+                + " ".join(f"{x:.2f}" for x in row["scores"])
+            )
+        print(f"best lambda {payload['best_lambda']:g} (in use: {payload['in_use']:g})")
+        print(f"wrote {args.out / 'fisheries_regularization.json'}")
     if args.command == "figure":
         from experiments.fisheries_f1 import ORDER, figure
 

@@ -80,7 +80,14 @@ PRESETS = {
 EPISODES = 100
 DP_GRID = 1000  # stock levels of the DP oracle (spec/fisheries.md)
 NUM_ENVS = 16
-LEARNED = ("max_sum", "max_sum_correction", "decomposed_dqn", "vdn", "dp_correction")
+LEARNED = ("max_sum", "max_sum_correction", "decomposed_dqn", "vdn", "dp_correction")  # prefixes
+# lambda of the regularised corrections (lambda * mean(delta^2), spec/algorithms.md): chosen by
+# ``select_regularization`` on held-out seeds (never the figure's), see
+# docs/fisheries_regularization.json. Unregularised, the per-boat corrections trained on
+# individual rewards drift towards selfish fishing (the tragedy of the commons).
+REGULARIZATION = 0.1
+SELECTION_SEEDS = (100, 101, 102, 103, 104)
+LAMBDAS = (0.0, 0.01, 0.03, 0.1, 0.3, 1.0)
 
 
 def _summary(scores, samples, wall, optimum) -> dict:
@@ -98,6 +105,52 @@ def _summary(scores, samples, wall, optimum) -> dict:
 def local_values(obs: jax.Array) -> jax.Array:
     """Each boat's own region as the single-boat observation: (10,) -> (10, 1)."""
     return obs[:, None]
+
+
+CORRECTED_SINGLE = ("max_sum_correction", "max_sum_correction_reg")
+
+
+def single_networks(preset: dict, num_envs: int, seeds: list[int], out: Path, name: str):
+    """Train (or resume) the single-boat network of every seed on the local problem; save
+    them. Returns (Q-model, sweep result, params per seed, wall time)."""
+    from experiments.fisheries import single_boat_network
+
+    local = single_boat()
+    single_q, _ = single_boat_network(local)
+    cfg = dqn.fisheries_config(preset["single"], num_envs=num_envs, eval_every=preset["eval_every"])
+    trainer = dqn.make_train(cfg, Fisheries(), single_q, local)
+    hp = sweep.stack([dqn.FISHERIES_HPARAMS] * len(seeds))
+    settings = [{"seed": s} for s in seeds]
+    t0 = time.perf_counter()
+    res = run_sweep(trainer, seeds, hp, settings, out, name)
+    wall = time.perf_counter() - t0
+    network = {"method": "single_boat", "hidden": list(dqn.FISHERIES_HIDDEN)}
+    save_policies(res, trainer, settings, out, name, network)
+    params = [trainer.unravel(jnp.asarray(f)) for f in np.asarray(res.state.params)]
+    return single_q, res, params, wall
+
+
+def per_boat_single_q(single_q):
+    """``(obs, lo) -> (10, 4)``: every boat's single-boat values on its own region."""
+
+    def q(obs, lo):
+        return corrections.per_agent_q_lo(lambda x: single_q.apply(lo, x, None), local_values)(obs)
+
+    return q
+
+
+def maxsum_correction(q_lo, delta_net, lo_example):
+    """Per-boat corrections ``Q_single(s_i, a_i) + delta_i(s, a_i)`` (w = 1), each run of a
+    sweep on its own frozen single network, with the regulariser ``lambda * mean(delta^2)``
+    whose lambda is each run's own (``correction_hparams``)."""
+    return corrections.corrected(q_lo, delta_net, 1.0, regularization=1.0, lo_params=lo_example)
+
+
+def correction_hparams(lam: float, lo=None) -> dqn.HParams:
+    """Hyperparameters of a correction built with a regulariser: w = 1, its own lambda (0 turns
+    the penalty off), and the frozen single network ``lo`` where it corrects one."""
+    q = {"w": 1.0, "lam": lam, **({"lo": lo} if lo is not None else {})}
+    return dqn.FISHERIES_HPARAMS.replace(q=q)
 
 
 def figure(
@@ -169,35 +222,17 @@ def figure(
 
     # -- the single-boat network, then max-sum ------------------------------------------------
     local = single_boat()
-    from experiments.fisheries import single_boat_network
-
-    single_q, _ = single_boat_network(local)
-    single_cfg = dqn.fisheries_config(
-        preset["single"], num_envs=num_envs, eval_every=preset["eval_every"]
-    )
-    single_trainer = dqn.make_train(single_cfg, Fisheries(), single_q, local)
-    single_params, single_wall = [], 0.0
-    if any(m not in results for m in ("max_sum", "max_sum_correction")):
-        hp_single = sweep.stack([dqn.FISHERIES_HPARAMS] * len(run_seeds))
-        t0 = time.perf_counter()
-        single_res = run_sweep(
-            single_trainer, run_seeds, hp_single, [{"seed": s} for s in run_seeds], out, "f1_single"
+    single_q = single_params = None
+    single_wall = 0.0
+    if any(m not in results for m in ("max_sum", *CORRECTED_SINGLE)):
+        single_q, single_res, single_params, single_wall = single_networks(
+            preset, num_envs, run_seeds, out, "f1_single"
         )
-        single_wall = time.perf_counter() - t0
-        network = {"method": "single_boat", "hidden": list(dqn.FISHERIES_HIDDEN)}
-        save_policies(
-            single_res, single_trainer, [{"seed": s} for s in run_seeds], out, "f1_single", network
-        )
-        flat = np.asarray(single_res.state.params)
-        single_params = [single_trainer.unravel(jnp.asarray(f)) for f in flat]
         # The local problem's own score (its DP optimum is 13.864), for reference.
         results["single_network_local_score"] = _summary(
             single_res.final("eval_score"), preset["single"], single_wall, optimum
         )
-
-    def q_single_per_boat(obs, lo):
-        return corrections.per_agent_q_lo(lambda x: single_q.apply(lo, x, None), local_values)(obs)
-
+    q_single_per_boat = per_boat_single_q(single_q)
     if "max_sum" not in results:
         t0 = time.perf_counter()
         policy = lambda k, obs, lo: fusion.joint_argmax(q_single_per_boat(obs, lo))
@@ -222,59 +257,140 @@ def figure(
         preset["dqn"], num_envs=num_envs, eval_every=preset["eval_every"]
     )
 
-    def learned(name, trainer, hparams, samples, extra_wall=0.0):
-        if name in results:
+    def learned(variants, trainer, samples, extra_wall=0.0):
+        """Train ``variants`` = [(method name, HParams per seed)] of one Q-model as one sweep
+        (one program to compile), then record each method; finished methods are skipped."""
+        todo = [(name, hps) for name, hps in variants if name not in results]
+        if not todo:
             return
         t0 = time.perf_counter()
         settings = [{"seed": s} for s in run_seeds]
-        res = run_sweep(trainer, run_seeds, hparams, settings, out, f"f1_{name}")
-        network = {"method": name, "hidden": list(dqn.FISHERIES_HIDDEN), "boats": n}
-        save_policies(res, trainer, settings, out, f"f1_{name}", network)
-        results[name] = _summary(
-            res.final("eval_score"), samples, extra_wall + time.perf_counter() - t0, optimum
+        res = run_sweep(
+            trainer,
+            run_seeds * len(todo),
+            sweep.stack([h for _, hps in todo for h in hps]),
+            [{"method": name, **s} for name, _ in todo for s in settings],
+            out,
+            f"f1_{todo[0][0]}",
         )
-        results[name]["curve_mean"] = np.mean(res.metrics["eval_score"], axis=0).tolist()
-        results[name]["curve_samples"] = res.metrics["samples"][0].tolist()
+        wall = (time.perf_counter() - t0) / len(todo)
+        for j, (name, _) in enumerate(todo):
+            part = res.select(list(range(j * len(run_seeds), (j + 1) * len(run_seeds))))
+            network = {"method": name, "hidden": list(dqn.FISHERIES_HIDDEN), "boats": n}
+            save_policies(part, trainer, settings, out, f"f1_{name}", network)
+            results[name] = _summary(part.final("eval_score"), samples, extra_wall + wall, optimum)
+            results[name]["curve_mean"] = np.mean(part.metrics["eval_score"], axis=0).tolist()
+            results[name]["curve_samples"] = part.metrics["samples"][0].tolist()
         save(refs)
 
-    # -- max-sum with correction: each seed corrects its own single network ------------------
-    if "max_sum_correction" not in results:
-        corrected = corrections.corrected(
-            q_single_per_boat, delta_net, weight=1.0, lo_params=single_params[0]
-        )
-        hp = sweep.stack(
-            [dqn.FISHERIES_HPARAMS.replace(q={"w": 1.0, "lo": p}) for p in single_params]
-        )
+    # -- max-sum with correction: each seed corrects its own single network, with and without
+    # the regulariser (one program: lambda is a hyperparameter, 0 switches the penalty off) ----
+    if any(m not in results for m in CORRECTED_SINGLE):
+        corrected = maxsum_correction(q_single_per_boat, delta_net, single_params[0])
         learned(
-            "max_sum_correction",
+            [
+                (name, [correction_hparams(lam, p) for p in single_params])
+                for name, lam in zip(CORRECTED_SINGLE, (0.0, REGULARIZATION), strict=True)
+            ],
             dqn.make_train(correction_cfg, env, corrected, params),
-            hp,
             preset["single"] + preset["correction"],
             single_wall,
         )
 
     # -- decomposed DQN (global reward) and VDN -----------------------------------------------
-    hp_plain = sweep.stack([dqn.FISHERIES_HPARAMS] * len(run_seeds))
+    hp_plain = [dqn.FISHERIES_HPARAMS] * len(run_seeds)
     decomposed = dqn.make_train(dqn_cfg, GlobalReward(env), per_boat, params, eval_env=env)
-    learned("decomposed_dqn", decomposed, hp_plain, preset["dqn"])
+    learned([("decomposed_dqn", hp_plain)], decomposed, preset["dqn"])
     boats_vdn = vdn.vdn_agents(jnp.zeros(1), local_values, n_actions, dqn.FISHERIES_HIDDEN)
-    learned("vdn", dqn.make_train(dqn_cfg, env, boats_vdn, params), hp_plain, preset["dqn"])
+    learned([("vdn", hp_plain)], dqn.make_train(dqn_cfg, env, boats_vdn, params), preset["dqn"])
 
     # -- a correction on the DP Q-table of the local problem ----------------------------------
     model1 = planning.build(local, grid)
     q_table = planning.q_table_fn(model1, planning.solve_stationary(model1).q)
     dp_prior = corrections.per_agent_q_lo(q_table, local_values)
-    dp_corrected = corrections.corrected(dp_prior, delta_net, weight=1.0)
-    hp_w = sweep.stack([dqn.FISHERIES_HPARAMS.replace(q={"w": 1.0})] * len(run_seeds))
+    dp_corrected = corrections.corrected(dp_prior, delta_net, 1.0, regularization=1.0)
     learned(
-        "dp_correction",
+        [
+            (name, [correction_hparams(lam)] * len(run_seeds))
+            for name, lam in (("dp_correction", 0.0), ("dp_correction_reg", REGULARIZATION))
+        ],
         dqn.make_train(correction_cfg, env, dp_corrected, params),
-        hp_w,
         preset["correction"],
     )
 
     payload = save(refs)
     plot(payload, out / "fisheries.png")
+    return payload
+
+
+def select_regularization(
+    out: Path,
+    preset_name: str = "full",
+    seeds: tuple[int, ...] = SELECTION_SEEDS,
+    lambdas: tuple[float, ...] = LAMBDAS,
+) -> dict:
+    """Choose lambda of the regularised max-sum correction on held-out seeds.
+
+    Single networks for ``seeds`` (never the figure's 0..4), then one sweep of the max-sum
+    correction over ``lambdas`` x ``seeds`` at the preset's budgets (all runs in one vmapped
+    program). Writes ``DIR/fisheries_regularization.json``: per lambda the per-seed scores, mean
+    and standard error; the best lambda by mean. Prints nothing; the caller reports.
+    """
+    if preset_name not in PRESETS:
+        raise ValueError(f"unknown preset {preset_name!r}: one of {sorted(PRESETS)}")
+    if not lambdas or min(lambdas) < 0:
+        raise ValueError(f"lambdas must be a non-empty list of values >= 0, got {lambdas}")
+    preset = PRESETS[preset_name]
+    num_envs = preset.get("num_envs", NUM_ENVS)
+    seeds = list(seeds)
+    t0 = time.perf_counter()
+    single_q, _, single_params, _ = single_networks(preset, num_envs, seeds, out, "lambda_single")
+    env, params = Fisheries(), multi_boat()
+    obs0, _ = env.reset(jax.random.key(0), params)
+    delta_net = per_agent_qmodel(
+        obs0, params.n_boats, len(params.actions), dqn.FISHERIES_HIDDEN, zero_head=True
+    )
+    corrected = maxsum_correction(per_boat_single_q(single_q), delta_net, single_params[0])
+    cfg = dqn.fisheries_config(
+        preset["correction"], num_envs=num_envs, eval_every=preset["correction"]
+    )
+    trainer = dqn.make_train(cfg, env, corrected, params)
+    runs = [(lam, i) for lam in lambdas for i in range(len(seeds))]
+    hp = sweep.stack([correction_hparams(lam, single_params[i]) for lam, i in runs])
+    settings = [{"lam": lam, "seed": seeds[i]} for lam, i in runs]
+    # No state checkpoints: 30 replay buffers would be gigabytes; a rerun repeats this sweep.
+    res = run_sweep(
+        trainer,
+        [seeds[i] for _, i in runs],
+        hp,
+        settings,
+        out,
+        "lambda_correction",
+        resume_state=False,
+        mode="vmap",
+    )
+    scores = np.asarray(res.final("eval_score"))
+    by_lambda = {}
+    for lam in lambdas:
+        picked = [scores[j] for j, (lam_j, _) in enumerate(runs) if lam_j == lam]
+        by_lambda[f"{lam:g}"] = _summary(picked, preset["correction"], 0.0, 1.0)
+        del by_lambda[f"{lam:g}"]["percent_of_stationary_optimum"]
+        del by_lambda[f"{lam:g}"]["wall_time_s"]
+    best = max(by_lambda, key=lambda k: by_lambda[k]["mean"])
+    payload = {
+        "by_lambda": by_lambda,
+        "best_lambda": float(best),
+        "in_use": REGULARIZATION,
+        "settings": {
+            "preset": preset_name,
+            "seeds": seeds,
+            "lambdas": list(lambdas),
+            "method": "max-sum correction, individual rewards, w = 1, final greedy evaluation",
+            "wall_time_s": time.perf_counter() - t0,
+            "machine": machine(),
+        },
+    }
+    write_json(out / "fisheries_regularization.json", payload)
     return payload
 
 
@@ -286,9 +402,11 @@ ORDER = [
     "fixed_0.1",
     "max_sum",
     "max_sum_correction",
+    "max_sum_correction_reg",
     "decomposed_dqn",
     "vdn",
     "dp_correction",
+    "dp_correction_reg",
 ]
 LABELS = {
     "random": "random",
@@ -298,9 +416,11 @@ LABELS = {
     "fixed_0.1": "conservative 0.1",
     "max_sum": "max-sum",
     "max_sum_correction": "max-sum +\ncorrection",
+    "max_sum_correction_reg": f"max-sum +\ncorr., λ={REGULARIZATION:g}",
     "decomposed_dqn": "decomposed\nDQN",
     "vdn": "VDN",
     "dp_correction": "DP prior +\ncorrection",
+    "dp_correction_reg": f"DP prior +\ncorr., λ={REGULARIZATION:g}",
 }
 
 

@@ -151,12 +151,29 @@ def f1_section(out: Path) -> list[str]:
         "|---|---|---|",
     ]
     ms, msc, dd = (methods[k]["mean"] for k in ("max_sum", "max_sum_correction", "decomposed_dqn"))
-    for text, a, b in (
+    claims = [
         ("max-sum + correction beats max-sum (13.89 > 12.62)", msc, ms),
         ("max-sum + correction beats decomposed DQN (13.89 > 13.77)", msc, dd),
         ("decomposed DQN beats max-sum (13.77 > 12.62)", dd, ms),
-    ):
+    ]
+    reg = methods.get("max_sum_correction_reg")
+    if reg is not None:
+        lam = fisheries_f1.REGULARIZATION
+        claims += [
+            (f"max-sum + correction (λ = {lam:g}) beats max-sum", reg["mean"], ms),
+            (f"max-sum + correction (λ = {lam:g}) beats decomposed DQN", reg["mean"], dd),
+        ]
+    for text, a, b in claims:
         lines.append(f"| {text} | {a:.2f} vs {b:.2f} ({a - b:+.2f}) | {_verdict(a > b)} |")
+    if reg is not None:
+        lines += [
+            "",
+            "λ is the weight of the regulariser λ·mean(δ²) (spec/algorithms.md), chosen on "
+            "held-out seeds 100-104 (`python -m experiments.fisheries regularization`), never "
+            "on these. Each boat's correction is trained on its own reward, while its catch "
+            "lowers every region's future stock: unregularised, the corrections move away "
+            "from the max-sum policy during training and lose score.",
+        ]
     return lines
 
 

@@ -90,9 +90,17 @@ def test_the_correction_trains_delta_only():
     with pytest.raises(ValueError, match="form="):
         corrections.corrected(corrections.zero_q_lo((2,)), delta, form="cubic")
     reg = corrections.corrected(corrections.zero_q_lo((2,)), delta, regularization=0.5)
-    assert float(reg.penalty(params, obs, None)) == pytest.approx(
-        0.5 * float(jnp.mean(delta.apply(params, obs) ** 2)), rel=1e-6
+    square = float(jnp.mean(delta.apply(params, obs) ** 2))
+    assert float(reg.penalty(params, obs, None)) == pytest.approx(0.5 * square, rel=1e-6)
+    # lambda is a hyperparameter like w: each run of a sweep scales the penalty by its own.
+    assert reg.hyper == {"w": 1.0, "lam": 0.5}
+    assert float(reg.penalty(params, obs, {"w": 1.0, "lam": 0.25})) == pytest.approx(
+        0.25 * square, rel=1e-6
     )
+    assert float(reg.penalty(params, obs, {"w": 1.0, "lam": 0.0})) == 0.0
+    assert corrections.corrected(corrections.zero_q_lo((2,)), delta).penalty is None
+    with pytest.raises(ValueError, match="regularization="):
+        corrections.corrected(corrections.zero_q_lo((2,)), delta, regularization=float("nan"))
 
 
 def test_a_correction_on_a_perfect_q_lo_stays_near_zero_and_keeps_the_optimal_policy():
@@ -147,11 +155,18 @@ def test_global_reward_shares_the_team_reward():
     env, params = Fisheries(), multi_boat(n_boats=3)
     obs, state = env.reset(jax.random.key(0), params)
     action = jnp.array([0, 1, 3])
-    _, _, r, *_ = env.step(jax.random.key(1), state, action, params)
+    wrapped = {reduce: GlobalReward(env, reduce) for reduce in ("sum", "mean")}
+
+    @jax.jit  # one program: eager dispatch of the samplers' primitives is slow
+    def steps(state):
+        plain = env.step(jax.random.key(1), state, action, params)[2]
+        shared = {k: w.step(jax.random.key(1), state, action, params) for k, w in wrapped.items()}
+        return plain, {k: (s[2], s[5]["individual_reward"]) for k, s in shared.items()}
+
+    r, shared = steps(state)
     for reduce, expected in (("sum", jnp.sum(r)), ("mean", jnp.mean(r))):
-        wrapped = GlobalReward(env, reduce)
-        _, _, shared, _, _, info = wrapped.step(jax.random.key(1), state, action, params)
-        np.testing.assert_allclose(np.asarray(shared), float(expected), rtol=1e-6)
-        np.testing.assert_array_equal(np.asarray(info["individual_reward"]), np.asarray(r))
+        reward, individual = shared[reduce]
+        np.testing.assert_allclose(np.asarray(reward), float(expected), rtol=1e-6)
+        np.testing.assert_array_equal(np.asarray(individual), np.asarray(r))
     with pytest.raises(ValueError, match="reduce="):
         GlobalReward(env, "max")

@@ -272,3 +272,15 @@ def test_a_shorter_budget_in_a_longer_program_is_the_shorter_run():
         sweep.run(long_trainer, keys, hp_b, progress=False, num_chunks=0)
     with pytest.raises(ValueError, match="schedule_samples"):
         dqn.HParams(schedule_samples=-1.0).check()
+
+
+def test_sweep_result_select_keeps_the_chosen_runs_in_order():
+    state = {"params": jnp.arange(12.0).reshape(4, 3), "step": jnp.arange(4)}
+    res = sweep.SweepResult(
+        state=state, metrics={"score": np.arange(8.0).reshape(4, 2)}, wall_time_s=1.5
+    )
+    part = res.select([2, 0])
+    np.testing.assert_array_equal(np.asarray(part.state["params"]), [[6, 7, 8], [0, 1, 2]])
+    np.testing.assert_array_equal(np.asarray(part.state["step"]), [2, 0])
+    np.testing.assert_array_equal(part.final("score"), [5.0, 1.0])
+    assert part.wall_time_s == 1.5
