@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 import subprocess
 import sys
 import time
@@ -94,11 +95,15 @@ def test_slice_history_is_the_constant_speed_drive_seen_through_the_occlusion():
 TINY = [sys.executable, "-m", "experiments.reproduce", "--preset", "tiny"]
 
 
+F1_FILES = ("fisheries.json", "fisheries.png", "reproduce.json")
+
+
 @pytest.fixture(scope="module")
 def reproduced(tmp_path_factory):
-    """Run A is killed once F1 has finished and F2 is under way, then started again; run B is
-    never interrupted. A and B run side by side (each compiles on its own core) and share one
-    compile cache, so A's second start compiles little."""
+    """Run A is killed once F1 has finished and F2 is under way, then started again. Run B
+    starts from a copy of A's finished F1 (its results, networks and stage log, nothing of F2)
+    and is never interrupted: so A resumed mid-F2 must give B's report. A's restart and B run
+    side by side (each compiles on its own core) and share one compile cache."""
     cache = tmp_path_factory.mktemp("cache")
     a, b = tmp_path_factory.mktemp("interrupted"), tmp_path_factory.mktemp("uninterrupted")
     args = lambda out: [*TINY, "--out", str(out), "--compile-cache", str(cache)]
@@ -111,7 +116,7 @@ def reproduced(tmp_path_factory):
     def tail(proc_index):
         return Path(logs[proc_index].name).read_text()[-3000:]
 
-    proc_a, proc_b = start(a), start(b)
+    proc_a = start(a)
     deadline = time.monotonic() + 900
     while not (a / "pareto.json").exists():  # written after F2's first finished sweep
         assert proc_a.poll() is None, tail(0)
@@ -125,8 +130,15 @@ def reproduced(tmp_path_factory):
         "single_mtime": (a / "checkpoints" / "pareto_single_c0.npz").stat().st_mtime_ns,
         "report_existed": (a / "report.md").exists(),
     }
-    proc_a = start(a)
-    for proc, index in ((proc_a, 2), (proc_b, 1)):
+    for name in F1_FILES:
+        shutil.copy2(a / name, b / name)
+    (b / "checkpoints").mkdir()
+    for path in (a / "checkpoints").glob("f1_*"):
+        shutil.copy2(path, b / "checkpoints" / path.name)
+    stages = json.loads((b / "reproduce.json").read_text())["stages"]
+    assert stages["f1"]["done"] and not stages.get("f2", {}).get("done", False)
+    proc_a, proc_b = start(a), start(b)
+    for proc, index in ((proc_a, 1), (proc_b, 2)):
         assert proc.wait(timeout=900) == 0, tail(index)
     for log in logs:
         log.close()
