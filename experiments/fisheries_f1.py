@@ -7,14 +7,18 @@ score, the sum over seasons of the mean individual reward):
 * max-sum: every boat acts by the single-boat network on its own region (trained on the local
   problem with 100k samples); no training on the 10-boat problem;
 * max-sum with correction: per-boat corrections ``Q_single(s_i, a_i) + delta_i(s, a_i)`` on the
-  frozen single network of the same seed, 60k more samples, individual rewards;
+  frozen single network of the same seed, 60k more samples, individual rewards; as the paper
+  (no regulariser) and with ``lambda * mean(delta^2)``, lambda = ``REGULARIZATION`` (chosen on
+  held-out seeds by ``select_regularization``);
 * decomposed DQN: one network per boat on the full state, the global reward, 160k samples;
 * VDN for the boats (beyond the paper): a shared per-boat network, team value = mean, 160k;
-* a correction on the DP Q-table of the local problem (a model-based prior), 60k samples;
+* a correction on the DP Q-table of the local problem (a model-based prior), 60k samples,
+  without and with the regulariser;
 * the DP optima (best stationary and best time-aware policy) as reference lines.
 
-Learned methods run 5 seeds each, all seeds of a method in one program. Results are written to
-``DIR/fisheries.json`` after every method, so a rerun skips the finished ones.
+Learned methods run 5 seeds each, all seeds of a method (and both lambdas of a correction) in
+one program. Results are written to ``DIR/fisheries.json`` after every method, so a rerun
+skips the finished ones.
 """
 
 from __future__ import annotations
@@ -84,10 +88,11 @@ LEARNED = ("max_sum", "max_sum_correction", "decomposed_dqn", "vdn", "dp_correct
 # lambda of the regularised corrections (lambda * mean(delta^2), spec/algorithms.md): chosen by
 # ``select_regularization`` on held-out seeds (never the figure's), see
 # docs/fisheries_regularization.json. Unregularised, the per-boat corrections trained on
-# individual rewards drift towards selfish fishing (the tragedy of the commons).
+# individual rewards drift to heavier fishing while they train and lose score (README, F1).
 REGULARIZATION = 0.1
 SELECTION_SEEDS = (100, 101, 102, 103, 104)
 LAMBDAS = (0.0, 0.01, 0.03, 0.1, 0.3, 1.0)
+CORRECTED_SINGLE = ("max_sum_correction", "max_sum_correction_reg")  # lambda 0, REGULARIZATION
 
 
 def _summary(scores, samples, wall, optimum) -> dict:
@@ -105,9 +110,6 @@ def _summary(scores, samples, wall, optimum) -> dict:
 def local_values(obs: jax.Array) -> jax.Array:
     """Each boat's own region as the single-boat observation: (10,) -> (10, 1)."""
     return obs[:, None]
-
-
-CORRECTED_SINGLE = ("max_sum_correction", "max_sum_correction_reg")
 
 
 def single_networks(preset: dict, num_envs: int, seeds: list[int], out: Path, name: str):
@@ -272,6 +274,7 @@ def figure(
             [{"method": name, **s} for name, _ in todo for s in settings],
             out,
             f"f1_{todo[0][0]}",
+            mode="vmap",  # about 2x faster than map here; deterministic for a given sweep
         )
         wall = (time.perf_counter() - t0) / len(todo)
         for j, (name, _) in enumerate(todo):
