@@ -11,9 +11,10 @@ What this module does instead, keeping the distribution exact:
   >= 10, inversion below. Binomial: BTRS (Hormann 1993) for ``n * min(p, 1 - p) >= 10``,
   inversion below. The acceptance tests compare against log-probabilities written in Loader's
   saddle-point form (``stirlerr`` and ``bd0``), which are accurate in float32 at any count.
-* **Vectorisation.** Every lane first tries the cheap squeeze of attempt 0 (about 86% accept
-  there). The rest are compacted into a small buffer where the full test and further attempts
-  run, so that the expensive path costs a fraction of the batch. A ``jax.custom_batching``
+* **Vectorisation.** Every lane first tries the cheap squeeze of attempt 0 (about 78% accept
+  there at means of hundreds and more; fewer at small means). The rest are compacted into a
+  buffer of a quarter of the lanes where the full test and further attempts run, so that the
+  expensive path costs a fraction of the batch. A ``jax.custom_batching``
   rule hands the whole vmapped batch to this routine, so it works per environment in user code.
 * **Randomness.** The uniforms of attempt ``j`` of lane ``r`` are a counter-based hash of
   (two words drawn from the caller's JAX key, r, j): the same key gives the same sample whether
@@ -37,7 +38,7 @@ _INVERSION_TERMS = 48  # mean < 10: P(X >= 48) < 1e-17, far below float32 resolu
 _SMALL_MEAN = 10.0
 _FULL_WIDTH_ATTEMPTS = 4  # unrolled in the slow-path buffer; each rejects about 12% of the time
 _MIN_BUFFER = 64
-_BUFFER_DIVISOR = 6
+_BUFFER_DIVISOR = 4
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
@@ -141,7 +142,10 @@ def binomial_log_pmf(k: jax.Array, n: jax.Array, p: jax.Array) -> jax.Array:
 
 
 def _buffer_size(lanes: int) -> int:
-    """Lanes of the slow-path buffer: about twice the expected share that needs it."""
+    """Lanes of the slow-path buffer: a quarter, above the ~22% that attempt 0's squeeze
+    rejects at the fisheries' means (measured; a batch with more small-mean lanes takes further
+    rounds). A third measured 2x slower on the fisheries step, a sixth 10% slower. Small
+    batches use every lane."""
     return lanes if lanes <= 4 * _MIN_BUFFER else max(_MIN_BUFFER, lanes // _BUFFER_DIVISOR)
 
 
@@ -163,8 +167,8 @@ def _rejection_driver(
 
     Attempt j of a lane always uses the uniforms of counters (2j, 2j + 1), so the result of a
     lane does not depend on how the lanes were batched. Every lane runs attempt 0's proposal
-    and squeeze (about 86% stop there). The rest, and the small-mean lanes, are compacted into
-    a buffer of about a sixth of the lanes, where the full tests of the first attempts run
+    and squeeze (about 78% stop there). The rest, and the small-mean lanes, are compacted into
+    a buffer of a quarter of the lanes, where the full tests of the first attempts run
     unrolled (XLA's CPU while loops are slow) and a loop finishes the rare lane rejected every
     time; a further round runs only if more lanes than the buffer holds need it.
     """
@@ -187,7 +191,7 @@ def _rejection_driver(
         k_sub = jnp.take_along_axis(k, first[:, None], axis=1)[:, 0]
         done = jnp.any(ok, axis=1) | ~valid
 
-        def body(c):  # rejected in every unrolled attempt: about 2e-4 of the buffered lanes
+        def body(c):  # rejected in every unrolled attempt: about 1e-3 of the buffered lanes
             j, k_sub, done = c
             u, v = _uniform(s0, s1, 2 * j), _uniform(s0, s1, 2 * j + 1)
             k_new, _ = propose(sub, u, v)
