@@ -160,8 +160,8 @@ def _rejection_driver(
     """Run a transformed-rejection sampler over flat lanes.
 
     ``propose(consts, u, v) -> (k, squeezed)``: one proposal and its cheap squeeze test.
-    ``accept(consts, k, u, v) -> accepted``: the full acceptance test of that proposal
-    (``squeezed`` implies ``accepted``). ``invert(consts, u) -> k``: the inversion sampler for
+    ``accept(consts, k, u, v) -> accepted``: the full acceptance test of that proposal (the
+    driver accepts ``squeezed | accepted``). ``invert(consts, u) -> k``: the inversion sampler for
     lanes with ``consts["small"]``. All arrays are flat ``(lanes,)``. Returns the sample per
     lane (float32, integer-valued).
 
@@ -185,8 +185,8 @@ def _rejection_driver(
         wide = jax.tree.map(lambda c: c[:, None], sub)
         s0w, s1w = s0[:, None], s1[:, None]
         u, v = _uniform(s0w, s1w, counters), _uniform(s0w, s1w, counters + 1)
-        k, _ = propose(wide, u, v)
-        ok = accept(wide, k, u, v) | wide["small"]
+        k, squeezed = propose(wide, u, v)
+        ok = squeezed | accept(wide, k, u, v) | wide["small"]
         first = jnp.argmax(ok, axis=1)
         k_sub = jnp.take_along_axis(k, first[:, None], axis=1)[:, 0]
         done = jnp.any(ok, axis=1) | ~valid
@@ -194,8 +194,8 @@ def _rejection_driver(
         def body(c):  # rejected in every unrolled attempt: about 1e-3 of the buffered lanes
             j, k_sub, done = c
             u, v = _uniform(s0, s1, 2 * j), _uniform(s0, s1, 2 * j + 1)
-            k_new, _ = propose(sub, u, v)
-            ok = accept(sub, k_new, u, v)
+            k_new, squeezed = propose(sub, u, v)
+            ok = squeezed | accept(sub, k_new, u, v)
             return j + 1, jnp.where(ok & ~done, k_new, k_sub), done | ok
 
         start = (jnp.uint32(_FULL_WIDTH_ATTEMPTS), k_sub, done)
@@ -263,8 +263,7 @@ def _poisson_flat(seed0, seed1, lam):
         reject = (k < 0) | ((us < 0.013) & (v > us))
         log_inv_alpha = jnp.log(1.1239 + 1.1328 / (c["b"] - 3.4))
         lhs = jnp.log(v) + log_inv_alpha - jnp.log(c["a"] / (us * us) + c["b"])
-        squeezed = (us >= 0.07) & (v <= c["vr"]) & (k >= 0)
-        return squeezed | (~reject & (lhs <= poisson_log_pmf(jnp.maximum(k, 0.0), c["lam"])))
+        return ~reject & (lhs <= poisson_log_pmf(jnp.maximum(k, 0.0), c["lam"]))
 
     def invert(c, u):
         lam_c = jnp.minimum(c["lam"], _SMALL_MEAN)
@@ -307,12 +306,11 @@ def _binomial_flat(seed0, seed1, n, p):
         n, p = c["n"], c["p"]
         us = 0.5 - jnp.abs(u01 - 0.5)
         inside = (k >= 0) & (k <= n)
-        squeezed = inside & (us >= 0.07) & (v <= c["vr"])
         log_alpha = jnp.log((2.83 + 5.1 / c["b"]) * jnp.sqrt(n * p * (1.0 - p)))
         lhs = jnp.log(v) + log_alpha - jnp.log(c["a"] / (us * us) + c["b"])
         mode = jnp.floor((n + 1.0) * p)
         rhs = binomial_log_pmf(jnp.clip(k, 0.0, n), n, p) - binomial_log_pmf(mode, n, p)
-        return squeezed | (inside & (lhs <= rhs))
+        return inside & (lhs <= rhs)
 
     def invert(c, u):
         n_c, p_c = c["n"], c["p"]
