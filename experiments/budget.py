@@ -36,7 +36,7 @@ import numpy as np  # noqa: E402
 from dcjax import checkpoint, sweep  # noqa: E402
 from envs_jax import crosswalk as cw  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
-from experiments.common import machine, write_json  # noqa: E402
+from experiments.common import machine, mean_stderr, write_json  # noqa: E402
 from experiments.crosswalk import time_to_cross  # noqa: E402
 from experiments.training import run_sweep, save_policies  # noqa: E402
 
@@ -92,14 +92,6 @@ def single_budgets(preset: dict) -> list[int]:
     """Every single-network budget needed: B for the decomposition, B - c for the correction."""
     c = preset["correction"]
     return sorted({*preset["budgets"], *(b - c for b in preset["budgets"])})
-
-
-def _stats(values: list[float]) -> dict:
-    v = np.asarray(values, float)
-    return {
-        "mean": float(v.mean()),
-        "stderr": float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0,
-    }
 
 
 def run(out: Path, preset_name: str = "full") -> dict:
@@ -271,12 +263,12 @@ def curves(results: dict, preset: dict) -> dict:
     for method in METHODS:
         rows = [results.get(f"{method}@{b}") for b in preset["budgets"]]
         done = [r for r in rows if r is not None]
-        success = [_stats([p["success"] for p in r["per_seed"]]) for r in done]
+        success = [mean_stderr([p["success"] for p in r["per_seed"]]) for r in done]
         out[method] = {
             "budgets": [r["samples"] for r in done],
             "mean": [st["mean"] for st in success],
             "stderr": [st["stderr"] for st in success],
-            "crash_mean": [_stats([p["crash"] for p in r["per_seed"]])["mean"] for r in done],
+            "crash_mean": [mean_stderr([p["crash"] for p in r["per_seed"]])["mean"] for r in done],
         }
     return out
 

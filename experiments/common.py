@@ -10,6 +10,7 @@ import tempfile
 from pathlib import Path
 
 import jax
+import numpy as np
 
 
 def write_json(path: Path, payload: dict) -> None:
@@ -40,6 +41,16 @@ def positive_float(text: str) -> float:
     if not value > 0:
         raise argparse.ArgumentTypeError(f"expected a positive number, got {value}")
     return value
+
+
+def mean_stderr(values) -> dict:
+    """``{"mean", "stderr"}`` of values (over seeds): the standard error uses ddof = 1 and is
+    0 for a single value; the mean is None for no values."""
+    v = np.asarray(values, float)
+    return {
+        "mean": float(v.mean()) if len(v) else None,
+        "stderr": float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0,
+    }
 
 
 def machine() -> dict:

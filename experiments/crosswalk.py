@@ -38,7 +38,7 @@ from dcjax.networks import mlp_qmodel
 from envs_jax import crosswalk as cw
 from envs_jax import render
 from envs_jax.wrappers import KMarkov
-from experiments.common import machine, positive_int, write_json
+from experiments.common import machine, mean_stderr, positive_int, write_json
 from experiments.training import run_sweep, save_policies
 
 CONFIGS = {"train": cw.train, "eval": cw.evaluation}
@@ -163,13 +163,7 @@ def single(seeds: int, budget: int, out: Path, num_envs: int = 16) -> dict:
     per_seed = [learned_metrics(result.metrics, i, last, eval_params) for i in range(seeds)]
     summary = {}
     for key in ("crash", "success", "timeout", "time_to_cross"):
-        values = np.array([m[key] for m in per_seed if m[key] is not None], float)
-        summary[key] = {
-            "mean": float(np.mean(values)) if len(values) else None,
-            "stderr": float(np.std(values, ddof=1) / np.sqrt(len(values)))
-            if len(values) > 1
-            else 0.0,
-        }
+        summary[key] = mean_stderr([m[key] for m in per_seed if m[key] is not None])
     curves = {
         "samples": result.metrics["samples"][0].tolist(),
         **{

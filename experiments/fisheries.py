@@ -34,7 +34,13 @@ from dcjax import dqn, planning, sweep
 from dcjax.evaluate import fixed_or_random_policy, make_evaluator
 from dcjax.networks import mlp_qmodel
 from envs_jax.fisheries import Fisheries, multi_boat, single_boat
-from experiments.common import machine, positive_float, positive_int, write_json
+from experiments.common import (
+    machine,
+    mean_stderr,
+    positive_float,
+    positive_int,
+    write_json,
+)
 from experiments.training import run_sweep, save_policies
 
 PAPER_SCORES = {  # the paper's bar chart (10 boats, 100 episodes)
@@ -169,8 +175,7 @@ def single(
         by_lr[f"{lr:g}"] = {
             "scores": s.tolist(),
             "seeds": [settings[i]["seed"] for i in rows],
-            "mean": float(np.mean(s)),
-            "stderr": float(np.std(s, ddof=1) / np.sqrt(len(s))) if len(s) > 1 else 0.0,
+            **mean_stderr(s),
             "percent_of_optimum": (100 * s / optimum).tolist(),
             "curve_mean": np.mean(result.metrics["eval_score"][rows], axis=0).tolist(),
         }

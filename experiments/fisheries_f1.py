@@ -41,7 +41,7 @@ from dcjax.evaluate import fixed_or_random_policy, make_evaluator  # noqa: E402
 from dcjax.networks import per_agent_qmodel  # noqa: E402
 from envs_jax.fisheries import Fisheries, multi_boat, single_boat  # noqa: E402
 from envs_jax.wrappers import GlobalReward  # noqa: E402
-from experiments.common import machine, write_json  # noqa: E402
+from experiments.common import machine, mean_stderr, write_json  # noqa: E402
 from experiments.training import run_sweep, save_policies  # noqa: E402
 
 PAPER = {
@@ -99,8 +99,7 @@ def _summary(scores, samples, wall, optimum) -> dict:
     scores = np.asarray(scores, float)
     return {
         "scores": scores.tolist(),
-        "mean": float(scores.mean()),
-        "stderr": float(scores.std(ddof=1) / np.sqrt(len(scores))) if len(scores) > 1 else 0.0,
+        **mean_stderr(scores),
         "samples": samples,
         "wall_time_s": wall,
         "percent_of_stationary_optimum": (100 * scores / optimum).tolist(),
@@ -375,10 +374,12 @@ def select_regularization(
     scores = np.asarray(res.final("eval_score"))
     by_lambda = {}
     for lam in lambdas:
-        picked = [scores[j] for j, (lam_j, _) in enumerate(runs) if lam_j == lam]
-        by_lambda[f"{lam:g}"] = _summary(picked, preset["correction"], 0.0, 1.0)
-        del by_lambda[f"{lam:g}"]["percent_of_stationary_optimum"]
-        del by_lambda[f"{lam:g}"]["wall_time_s"]
+        picked = [float(scores[j]) for j, (lam_j, _) in enumerate(runs) if lam_j == lam]
+        by_lambda[f"{lam:g}"] = {
+            "scores": picked,
+            **mean_stderr(picked),
+            "samples": preset["correction"],
+        }
     best = max(by_lambda, key=lambda k: by_lambda[k]["mean"])
     payload = {
         "by_lambda": by_lambda,
