@@ -271,12 +271,12 @@ def main(argv=None) -> None:
     if args.command == "regularization":
         from experiments.fisheries_f1 import LAMBDAS, select_regularization
 
-        lambdas = tuple(args.lambdas or LAMBDAS)
-        if min(lambdas) < 0:
-            parser.error("--lambdas: every value must be >= 0")
-        payload = select_regularization(
-            args.out, "quick" if args.quick else "full", lambdas=lambdas
-        )
+        try:
+            payload = select_regularization(
+                args.out, "quick" if args.quick else "full", lambdas=tuple(args.lambdas or LAMBDAS)
+            )
+        except ValueError as err:  # invalid lambdas, checked before anything is compiled
+            parser.error(str(err))
         for lam, row in payload["by_lambda"].items():
             print(
                 f"lambda {lam:>6}: mean {row['mean']:.3f} +- {row['stderr']:.3f}  seeds "

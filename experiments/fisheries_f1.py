@@ -140,10 +140,11 @@ def per_boat_single_q(single_q):
     return q
 
 
-def maxsum_correction(q_lo, delta_net, lo_example):
-    """Per-boat corrections ``Q_single(s_i, a_i) + delta_i(s, a_i)`` (w = 1), each run of a
-    sweep on its own frozen single network, with the regulariser ``lambda * mean(delta^2)``
-    whose lambda is each run's own (``correction_hparams``)."""
+def swept_correction(q_lo, delta_net, lo_example=None):
+    """Per-boat corrections ``Q_lo(s_i, a_i) + delta_i(s, a_i)`` (w = 1) with the regulariser
+    ``lambda * mean(delta^2)``, whose lambda is each run's own (``correction_hparams``; the 1.0
+    here only switches the penalty on). With ``lo_example``, each run corrects its own frozen
+    single network."""
     return corrections.corrected(q_lo, delta_net, 1.0, regularization=1.0, lo_params=lo_example)
 
 
@@ -288,7 +289,7 @@ def figure(
     # -- max-sum with correction: each seed corrects its own single network, with and without
     # the regulariser (one program: lambda is a hyperparameter, 0 switches the penalty off) ----
     if any(m not in results for m in CORRECTED_SINGLE):
-        corrected = maxsum_correction(q_single_per_boat, delta_net, single_params[0])
+        corrected = swept_correction(q_single_per_boat, delta_net, single_params[0])
         learned(
             [
                 (name, [correction_hparams(lam, p) for p in single_params])
@@ -310,7 +311,7 @@ def figure(
     model1 = planning.build(local, grid)
     q_table = planning.q_table_fn(model1, planning.solve_stationary(model1).q)
     dp_prior = corrections.per_agent_q_lo(q_table, local_values)
-    dp_corrected = corrections.corrected(dp_prior, delta_net, 1.0, regularization=1.0)
+    dp_corrected = swept_correction(dp_prior, delta_net)
     learned(
         [
             (name, [correction_hparams(lam)] * len(run_seeds))
@@ -352,7 +353,7 @@ def select_regularization(
     delta_net = per_agent_qmodel(
         obs0, params.n_boats, len(params.actions), dqn.FISHERIES_HIDDEN, zero_head=True
     )
-    corrected = maxsum_correction(per_boat_single_q(single_q), delta_net, single_params[0])
+    corrected = swept_correction(per_boat_single_q(single_q), delta_net, single_params[0])
     cfg = dqn.fisheries_config(
         preset["correction"], num_envs=num_envs, eval_every=preset["correction"]
     )
