@@ -113,6 +113,26 @@ def decomposed_q_lo(
     return lambda obs: reduce(jax.vmap(q_local)(decompose(obs)))
 
 
+def switch_q_lo(*q_los: Callable[[jax.Array, Any], jax.Array]) -> Callable:
+    """Several low-fidelity values in one Q-model, chosen per run: ``q(obs, lo)`` is
+    ``q_los[lo["prior"]](obs, lo["params"])``.
+
+    Pass it to :func:`corrected` with ``lo_params={"prior": i, "params": p}``: ``prior`` is then
+    a hyperparameter (``HParams.q["lo"]``), so corrections of several priors train as one sweep
+    and compile once. Every ``q_los[j]`` takes ``(obs, params)`` with the same ``params``
+    structure (a prior without parameters ignores them). Vmapped over runs, every prior is
+    evaluated and each run's own is selected; all must return the same shape.
+    """
+    if not q_los:
+        raise ValueError("switch_q_lo needs at least one low-fidelity value")
+    branches = [lambda obs, params, f=f: f(obs, params) for f in q_los]
+
+    def q(obs, lo):
+        return jax.lax.switch(lo["prior"], branches, obs, lo["params"])
+
+    return q
+
+
 def per_agent_q_lo(q_local: QLo, local_obs: Callable[[jax.Array], jax.Array]) -> QLo:
     """One local value per agent, unfused: (agents, A). Boats: boat i's single-boat value on
     its own region's stock, ``local_obs(obs) = obs[:, None]`` (n, 1)."""

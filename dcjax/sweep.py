@@ -34,13 +34,20 @@ from dcjax import checkpoint
 from dcjax.dqn import HParams, Trainer
 
 
+def _leaf(value) -> jax.Array:
+    """float32, except arrays of an integer dtype (e.g. an index in ``HParams.q``), kept."""
+    if isinstance(value, jax.Array | np.ndarray) and np.issubdtype(value.dtype, np.integer):
+        return jnp.asarray(value)
+    return jnp.asarray(value, jnp.float32)
+
+
 def stack(runs: list[HParams]) -> HParams:
     """One HParams with a leading runs axis from a list (all with the same structure)."""
     if not runs:
         raise ValueError("need at least one HParams")
     for hp in runs:
         hp.check()
-    return jax.tree.map(lambda *x: jnp.stack([jnp.asarray(v, jnp.float32) for v in x]), *runs)
+    return jax.tree.map(lambda *x: jnp.stack([_leaf(v) for v in x]), *runs)
 
 
 def grid(base: HParams, seeds: int, **axes: list) -> tuple[list[int], HParams, list[dict]]:

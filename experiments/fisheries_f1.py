@@ -16,8 +16,8 @@ score, the sum over seasons of the mean individual reward):
   without and with the regulariser;
 * the DP optima (best stationary and best time-aware policy) as reference lines.
 
-Learned methods run 5 seeds each, all seeds of a method (and both lambdas of a correction) in
-one program. Results are written to ``DIR/fisheries.json`` after every method, so a rerun
+Learned methods run 5 seeds each, all seeds of a method in one program; the four corrections
+(two priors, two lambdas) are one program too, as their prior and lambda are hyperparameters. Results are written to ``DIR/fisheries.json`` after every method, so a rerun
 skips the finished ones.
 """
 
@@ -93,6 +93,13 @@ REGULARIZATION = 0.1
 SELECTION_SEEDS = (100, 101, 102, 103, 104)
 LAMBDAS = (0.0, 0.01, 0.03, 0.1, 0.3, 1.0)
 CORRECTED_SINGLE = ("max_sum_correction", "max_sum_correction_reg")  # lambda 0, REGULARIZATION
+# The corrections of F1: name -> (prior: 0 the max-sum of single networks, 1 the DP table; lambda)
+CORRECTIONS = {
+    "max_sum_correction": (0, 0.0),
+    "max_sum_correction_reg": (0, REGULARIZATION),
+    "dp_correction": (1, 0.0),
+    "dp_correction_reg": (1, REGULARIZATION),
+}
 
 
 def _summary(scores, samples, wall, optimum) -> dict:
@@ -111,13 +118,24 @@ def local_values(obs: jax.Array) -> jax.Array:
     return obs[:, None]
 
 
+def single_network(local):
+    """The single-boat Q-model of the local problem (experiments.fisheries)."""
+    from experiments.fisheries import single_boat_network
+
+    return single_boat_network(local)[0]
+
+
+def blank_params(qmodel):
+    """Zero parameters of ``qmodel``'s structure: a placeholder where a run needs none."""
+    shapes = jax.eval_shape(qmodel.init, jax.random.key(0))
+    return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+
+
 def single_networks(preset: dict, num_envs: int, seeds: list[int], out: Path, name: str):
     """Train (or resume) the single-boat network of every seed on the local problem; save
     them. Returns (Q-model, sweep result, params per seed, wall time)."""
-    from experiments.fisheries import single_boat_network
-
     local = single_boat()
-    single_q, _ = single_boat_network(local)
+    single_q = single_network(local)
     cfg = dqn.fisheries_config(preset["single"], num_envs=num_envs, eval_every=preset["eval_every"])
     trainer = dqn.make_train(cfg, Fisheries(), single_q, local)
     hp = sweep.stack([dqn.FISHERIES_HPARAMS] * len(seeds))
@@ -143,8 +161,9 @@ def per_boat_single_q(single_q):
 def swept_correction(q_lo, delta_net, lo_example=None):
     """Per-boat corrections ``Q_lo(s_i, a_i) + delta_i(s, a_i)`` (w = 1) with the regulariser
     ``lambda * mean(delta^2)``, whose lambda is each run's own (``correction_hparams``; the 1.0
-    here only switches the penalty on). With ``lo_example``, each run corrects its own frozen
-    single network."""
+    here only switches the penalty on). With ``lo_example`` (the structure of each run's
+    ``hyper["lo"]``), ``q_lo(obs, lo)`` takes per-run parameters: each run corrects its own
+    frozen single network, or its own prior of ``corrections.switch_q_lo``."""
     return corrections.corrected(q_lo, delta_net, 1.0, regularization=1.0, lo_params=lo_example)
 
 
@@ -224,16 +243,17 @@ def figure(
 
     # -- the single-boat network, then max-sum ------------------------------------------------
     local = single_boat()
-    single_q = single_params = None
+    single_params = None
     single_wall = 0.0
     if any(m not in results for m in ("max_sum", *CORRECTED_SINGLE)):
-        single_q, single_res, single_params, single_wall = single_networks(
+        _, single_res, single_params, single_wall = single_networks(
             preset, num_envs, run_seeds, out, "f1_single"
         )
         # The local problem's own score (its DP optimum is 13.864), for reference.
         results["single_network_local_score"] = _summary(
             single_res.final("eval_score"), preset["single"], single_wall, optimum
         )
+    single_q = single_network(local)
     q_single_per_boat = per_boat_single_q(single_q)
     if "max_sum" not in results:
         t0 = time.perf_counter()
@@ -259,10 +279,11 @@ def figure(
         preset["dqn"], num_envs=num_envs, eval_every=preset["eval_every"]
     )
 
-    def learned(variants, trainer, samples, extra_wall=0.0):
-        """Train ``variants`` = [(method name, HParams per seed)] of one Q-model as one sweep
-        (one program to compile), then record each method; finished methods are skipped."""
-        todo = [(name, hps) for name, hps in variants if name not in results]
+    def learned(variants, trainer):
+        """Train ``variants`` = [(method name, HParams per seed, samples, extra wall time)] of
+        one Q-model as one sweep (one program to compile), then record each method; finished
+        methods are skipped."""
+        todo = [v for v in variants if v[0] not in results]
         if not todo:
             return
         t0 = time.perf_counter()
@@ -270,14 +291,14 @@ def figure(
         res = run_sweep(
             trainer,
             run_seeds * len(todo),
-            sweep.stack([h for _, hps in todo for h in hps]),
-            [{"method": name, **s} for name, _ in todo for s in settings],
+            sweep.stack([h for _, hps, _, _ in todo for h in hps]),
+            [{"method": name, **s} for name, *_ in todo for s in settings],
             out,
             f"f1_{todo[0][0]}",
             mode="vmap",  # about 2x faster than map here; deterministic for a given sweep
         )
         wall = (time.perf_counter() - t0) / len(todo)
-        for j, (name, _) in enumerate(todo):
+        for j, (name, _, samples, extra_wall) in enumerate(todo):
             part = res.select(list(range(j * len(run_seeds), (j + 1) * len(run_seeds))))
             network = {"method": name, "hidden": list(dqn.FISHERIES_HIDDEN), "boats": n}
             save_policies(part, trainer, settings, out, f"f1_{name}", network)
@@ -286,39 +307,42 @@ def figure(
             results[name]["curve_samples"] = part.metrics["samples"][0].tolist()
         save(refs)
 
-    # -- max-sum with correction: each seed corrects its own single network, with and without
-    # the regulariser (one program: lambda is a hyperparameter, 0 switches the penalty off) ----
-    if any(m not in results for m in CORRECTED_SINGLE):
-        corrected = swept_correction(q_single_per_boat, delta_net, single_params[0])
-        learned(
-            [
-                (name, [correction_hparams(lam, p) for p in single_params])
-                for name, lam in zip(CORRECTED_SINGLE, (0.0, REGULARIZATION), strict=True)
-            ],
-            dqn.make_train(correction_cfg, env, corrected, params),
-            preset["single"] + preset["correction"],
-            single_wall,
-        )
+    # -- the corrections: of each seed's own frozen single network (max-sum prior) and of the
+    # DP Q-table of the local problem (model-based prior), each without and with the
+    # regulariser. One program: the prior and lambda are hyperparameters -------------------
+    model1 = planning.build(local, grid)
+    q_table = planning.q_table_fn(model1, planning.solve_stationary(model1).q)
+    dp_prior = corrections.per_agent_q_lo(q_table, local_values)
+    priors = corrections.switch_q_lo(q_single_per_boat, lambda obs, _: dp_prior(obs))
+    blank = blank_params(single_q)  # the DP prior's runs carry no network
+    lo_params = {
+        0: single_params or [blank] * len(run_seeds),  # None when every max-sum run is done
+        1: [blank] * len(run_seeds),
+    }
+    corrected = swept_correction(priors, delta_net, {"prior": jnp.int32(0), "params": blank})
+    learned(
+        [
+            (
+                name,
+                [
+                    correction_hparams(lam, {"prior": jnp.int32(prior), "params": p})
+                    for p in lo_params[prior]
+                ],
+                preset["correction"] + (preset["single"] if prior == 0 else 0),
+                single_wall if prior == 0 else 0.0,
+            )
+            for name, (prior, lam) in CORRECTIONS.items()
+        ],
+        dqn.make_train(correction_cfg, env, corrected, params),
+    )
 
     # -- decomposed DQN (global reward) and VDN -----------------------------------------------
     hp_plain = [dqn.FISHERIES_HPARAMS] * len(run_seeds)
     decomposed = dqn.make_train(dqn_cfg, GlobalReward(env), per_boat, params, eval_env=env)
-    learned([("decomposed_dqn", hp_plain)], decomposed, preset["dqn"])
+    learned([("decomposed_dqn", hp_plain, preset["dqn"], 0.0)], decomposed)
     boats_vdn = vdn.vdn_agents(jnp.zeros(1), local_values, n_actions, dqn.FISHERIES_HIDDEN)
-    learned([("vdn", hp_plain)], dqn.make_train(dqn_cfg, env, boats_vdn, params), preset["dqn"])
-
-    # -- a correction on the DP Q-table of the local problem ----------------------------------
-    model1 = planning.build(local, grid)
-    q_table = planning.q_table_fn(model1, planning.solve_stationary(model1).q)
-    dp_prior = corrections.per_agent_q_lo(q_table, local_values)
-    dp_corrected = swept_correction(dp_prior, delta_net)
     learned(
-        [
-            (name, [correction_hparams(lam)] * len(run_seeds))
-            for name, lam in (("dp_correction", 0.0), ("dp_correction_reg", REGULARIZATION))
-        ],
-        dqn.make_train(correction_cfg, env, dp_corrected, params),
-        preset["correction"],
+        [("vdn", hp_plain, preset["dqn"], 0.0)], dqn.make_train(dqn_cfg, env, boats_vdn, params)
     )
 
     payload = save(refs)

@@ -18,7 +18,7 @@ from tests_helpers import (
     table_qmodel,
 )
 
-from dcjax import corrections, dqn, fusion, vdn
+from dcjax import corrections, dqn, fusion, sweep, vdn
 from dcjax.networks import mlp_qmodel, per_agent_qmodel
 from envs_jax import crosswalk as cw
 
@@ -101,6 +101,37 @@ def test_the_correction_trains_delta_only():
     assert corrections.corrected(corrections.zero_q_lo((2,)), delta).penalty is None
     with pytest.raises(ValueError, match="regularization="):
         corrections.corrected(corrections.zero_q_lo((2,)), delta, regularization=float("nan"))
+
+
+def test_switch_q_lo_picks_each_runs_prior_in_one_program():
+    lo_net = mlp_qmodel(jnp.zeros(3), 2, (4,))
+    lo_params = lo_net.init(jax.random.key(0))
+    table = lambda obs, _: jnp.array([obs[0], -obs[1]])  # a prior without parameters
+    priors = corrections.switch_q_lo(lambda obs, p: lo_net.apply(p, obs), table)
+    delta = mlp_qmodel(jnp.zeros(3), 2, (5,))
+    model = corrections.corrected(priors, delta, 0.5, lo_params={"prior": 0, "params": lo_params})
+    params = model.init(jax.random.key(1))
+    obs = jnp.array([0.3, -0.2, 0.5])
+    d = delta.apply(params, obs)
+    expected = [lo_net.apply(lo_params, obs) + 0.5 * d, jnp.array([0.3, 0.2]) + 0.5 * d]
+    # The prior index is a hyperparameter: it survives sweep.stack as an integer, and the
+    # vmapped runs of one program each use their own prior.
+    hp = sweep.stack(
+        [
+            dqn.HParams(q={"w": 0.5, "lo": {"prior": jnp.int32(i), "params": lo_params}})
+            for i in (0, 1, 0)
+        ]
+    )
+    assert hp.q["lo"]["prior"].dtype == jnp.int32
+    got = jax.jit(jax.vmap(lambda h: model.apply(params, obs, h)))(hp.q)
+    for run, prior in enumerate((0, 1, 0)):
+        np.testing.assert_allclose(np.asarray(got[run]), np.asarray(expected[prior]), rtol=1e-6)
+    grads = jax.grad(
+        lambda p: jnp.sum(model.apply(params, obs, {"w": 0.5, "lo": {"prior": 0, "params": p}}))
+    )(lo_params)
+    assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree.leaves(grads))
+    with pytest.raises(ValueError, match="at least one"):
+        corrections.switch_q_lo()
 
 
 def test_a_correction_on_a_perfect_q_lo_stays_near_zero_and_keeps_the_optimal_policy():
