@@ -25,12 +25,16 @@ What this module does instead, keeping the distribution exact:
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import core
+from jax.extend.core import Primitive
+from jax.interpreters import batching, mlir
 
 _U32 = jnp.uint32
 _GOLDEN = np.uint32(0x9E3779B9)
@@ -340,25 +344,34 @@ def _flat_call(flat_fn, words, *arrays):
     return out.reshape(shape)
 
 
-def _make_batched(flat_fn):
-    @jax.custom_batching.custom_vmap
-    def batched(words, *arrays):
-        return _flat_call(flat_fn, words, *arrays)
+def _make_batched(name: str, flat_fn):
+    """``flat_fn`` as a primitive whose batching rule merges the batch into its lanes.
 
-    @batched.def_vmap
-    def rule(axis_size, in_batched, words, *arrays):
-        def full(x, is_batched):
-            return x if is_batched else jnp.broadcast_to(x, (axis_size, *x.shape))
+    A primitive rather than ``jax.custom_batching.custom_vmap``: custom_vmap traces the whole
+    sampler again at every vmap level (the fisheries training program nests three), which was
+    most of its tracing time; the primitive's sampler is traced once, when it is lowered.
+    """
+    impl = functools.partial(_flat_call, flat_fn)
+    prim = Primitive(f"dcjax_{name}")
+    prim.def_impl(jax.jit(impl))
+    prim.def_abstract_eval(lambda words, *arrays: core.ShapedArray(arrays[0].shape, jnp.float32))
+    mlir.register_lowering(prim, mlir.lower_fun(impl, multiple_results=False))
 
-        words = full(words, in_batched[0])
-        arrays = [full(x, bat) for x, bat in zip(arrays, in_batched[1:], strict=True)]
-        outer = (axis_size, words.shape[1])
-        merged = batched(
-            words.reshape(-1, 2), *(x.reshape(axis_size * x.shape[1], *x.shape[2:]) for x in arrays)
+    def rule(args, dims):
+        size = next(x.shape[d] for x, d in zip(args, dims, strict=True) if d is not None)
+
+        def leading(x, d):
+            return jnp.broadcast_to(x, (size, *x.shape)) if d is None else jnp.moveaxis(x, d, 0)
+
+        words, *arrays = (leading(x, d) for x, d in zip(args, dims, strict=True))
+        outer = (size, words.shape[1])
+        merged = prim.bind(
+            words.reshape(-1, 2), *(x.reshape(size * x.shape[1], *x.shape[2:]) for x in arrays)
         )
-        return merged.reshape(*outer, *merged.shape[1:]), True
+        return merged.reshape(*outer, *merged.shape[1:]), 0
 
-    return batched
+    batching.primitive_batchers[prim] = rule
+    return prim.bind
 
 
 def _normal(seed0, seed1):
@@ -393,10 +406,10 @@ def _binomial_normal_flat(seed0, seed1, n, p):
 
 
 _BATCHED = {
-    ("poisson", "exact"): _make_batched(_poisson_flat),
-    ("binomial", "exact"): _make_batched(_binomial_flat),
-    ("poisson", "normal"): _make_batched(_poisson_normal_flat),
-    ("binomial", "normal"): _make_batched(_binomial_normal_flat),
+    ("poisson", "exact"): _make_batched("poisson", _poisson_flat),
+    ("binomial", "exact"): _make_batched("binomial", _binomial_flat),
+    ("poisson", "normal"): _make_batched("poisson_normal", _poisson_normal_flat),
+    ("binomial", "normal"): _make_batched("binomial_normal", _binomial_normal_flat),
 }
 SAMPLERS = ("exact", "normal")
 
