@@ -140,10 +140,19 @@ def build(params: FisheriesParams, grid_size: int = 1000, bins: int = _BINS) -> 
         lo_t = start[:, None] + b[None, :] * width[:, None]
         hi_t = lo_t + width[:, None] - 1.0
         survive_max = np.floor(grid - float(params.min_population))[:, None]
+        clipped = hi_t > survive_max
         hi_t = np.minimum(hi_t, survive_max)
         ok = lo_t <= hi_t
-        mass = stats.poisson.cdf(hi_t, mu[:, None]) - stats.poisson.cdf(lo_t - 1, mu[:, None])
-        part = stats.poisson.cdf(hi_t - 1, mu[:, None]) - stats.poisson.cdf(lo_t - 2, mu[:, None])
+        # Bins are contiguous, so the CDF is needed at bins + 1 edges (and the cap) only, not
+        # at four points per bin: P(lo <= X <= hi) and, for the bin's mean,
+        # P(lo - 1 <= X <= hi - 1) = mass - pmf(hi) + pmf(lo - 1). (scipy's CDF dominated.)
+        edges = start[:, None] + np.arange(bins + 1)[None, :] * width[:, None] - 1.0
+        cdf, pmf = stats.poisson.cdf(edges, mu[:, None]), stats.poisson.pmf(edges, mu[:, None])
+        cap_cdf = stats.poisson.cdf(survive_max, mu[:, None])
+        cap_pmf = stats.poisson.pmf(survive_max, mu[:, None])
+        cdf_hi = np.where(clipped, cap_cdf, cdf[:, 1:])
+        mass = cdf_hi - cdf[:, :-1]
+        part = mass - np.where(clipped, cap_pmf, pmf[:, 1:]) + pmf[:, :-1]
         ok &= mass > 1e-300
         mean_t = np.where(ok, mu[:, None] * part / np.where(ok, mass, 1.0), lo_t)
         single = hi_t == lo_t
