@@ -44,6 +44,25 @@ def fixed_or_random_policy(space: Discrete | MultiDiscrete) -> Policy:
     return policy
 
 
+def switch_policy(*policies: Policy) -> Policy:
+    """Several policies as one: with ``theta = (i, thetas)`` it acts as ``policies[i]`` with
+    ``thetas[i]``, so one compiled evaluator scores policies of different kinds (fixed
+    baselines and a network, say). Pass ``i`` as an int32 array and keep every entry of
+    ``thetas`` the same structure from call to call (a placeholder where unused): then no call
+    retraces. All policies must return actions of the same shape and dtype."""
+    if not policies:
+        raise ValueError("switch_policy needs at least one policy")
+    branches = [
+        lambda key, obs, thetas, p=p, j=j: p(key, obs, thetas[j]) for j, p in enumerate(policies)
+    ]
+
+    def policy(key, obs, theta):
+        index, thetas = theta
+        return jax.lax.switch(index, branches, key, obs, thetas)
+
+    return policy
+
+
 def fixed_policy(space: Discrete | MultiDiscrete, action: int) -> Policy:
     """Always the same action index (for the boats: every boat takes it)."""
     if not 0 <= action < space.n:

@@ -17,8 +17,9 @@ score, the sum over seasons of the mean individual reward):
 * the DP optima (best stationary and best time-aware policy) as reference lines.
 
 Learned methods run 5 seeds each, all seeds of a method in one program; the four corrections
-(two priors, two lambdas) are one program too, as their prior and lambda are hyperparameters. Results are written to ``DIR/fisheries.json`` after every method, so a rerun
-skips the finished ones.
+(two priors, two lambdas) are one program too, as their prior and lambda are hyperparameters,
+and the baselines and max-sum share one evaluator. Results are written to
+``DIR/fisheries.json`` after every method, so a rerun skips the finished ones.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from dcjax import corrections, dqn, fusion, planning, sweep, vdn  # noqa: E402
-from dcjax.evaluate import fixed_or_random_policy, make_evaluator  # noqa: E402
+from dcjax.evaluate import fixed_or_random_policy, make_evaluator, switch_policy  # noqa: E402
 from dcjax.networks import per_agent_qmodel  # noqa: E402
 from envs_jax.fisheries import Fisheries, multi_boat, single_boat  # noqa: E402
 from envs_jax.wrappers import GlobalReward  # noqa: E402
@@ -227,22 +228,30 @@ def figure(
     }
     optimum = refs["dp_stationary"]
 
-    # -- baselines ---------------------------------------------------------------------------
-    run_fixed = make_evaluator(
-        env, params, fixed_or_random_policy(env.action_space(params)), EPISODES, 100
+    # -- baselines, the single-boat network, then max-sum: every baseline and max-sum policy
+    # in one evaluator (one program): theta = (0, (share index or -1, -)) or (1, (-, network))
+    local = single_boat()
+    single_q = single_network(local)
+    q_single_per_boat = per_boat_single_q(single_q)
+    blank = blank_params(single_q)  # where a run or policy has no single network
+    max_sum_policy = lambda k, obs, lo: fusion.joint_argmax(q_single_per_boat(obs, lo))
+    run_policy = make_evaluator(
+        env,
+        params,
+        switch_policy(fixed_or_random_policy(env.action_space(params)), max_sum_policy),
+        EPISODES,
+        100,
     )
     for i, (name, theta) in enumerate(
         [("random", -1)] + [(f"fixed_{a}", j) for j, a in enumerate(params.actions)]
     ):
         if name not in results:
             t0 = time.perf_counter()
-            res = run_fixed(jax.random.fold_in(key, i), theta)
+            res = run_policy(jax.random.fold_in(key, i), (jnp.int32(0), (jnp.int32(theta), blank)))
             results[name] = _summary([res.mean], 0, time.perf_counter() - t0, optimum)
             results[name]["stderr"] = res.stderr  # over episodes (one policy)
     save(refs)
 
-    # -- the single-boat network, then max-sum ------------------------------------------------
-    local = single_boat()
     single_params = None
     single_wall = 0.0
     if any(m not in results for m in ("max_sum", *CORRECTED_SINGLE)):
@@ -253,14 +262,12 @@ def figure(
         results["single_network_local_score"] = _summary(
             single_res.final("eval_score"), preset["single"], single_wall, optimum
         )
-    single_q = single_network(local)
-    q_single_per_boat = per_boat_single_q(single_q)
     if "max_sum" not in results:
         t0 = time.perf_counter()
-        policy = lambda k, obs, lo: fusion.joint_argmax(q_single_per_boat(obs, lo))
-        run = make_evaluator(env, params, policy, EPISODES, 100)
         scores = [
-            run(jax.random.fold_in(key, 50 + i), single_params[i]).mean
+            run_policy(
+                jax.random.fold_in(key, 50 + i), (jnp.int32(1), (jnp.int32(-1), single_params[i]))
+            ).mean
             for i in range(len(run_seeds))
         ]
         results["max_sum"] = _summary(
@@ -314,7 +321,6 @@ def figure(
     q_table = planning.q_table_fn(model1, planning.solve_stationary(model1).q)
     dp_prior = corrections.per_agent_q_lo(q_table, local_values)
     priors = corrections.switch_q_lo(q_single_per_boat, lambda obs, _: dp_prior(obs))
-    blank = blank_params(single_q)  # the DP prior's runs carry no network
     lo_params = {
         0: single_params or [blank] * len(run_seeds),  # None when every max-sum run is done
         1: [blank] * len(run_seeds),

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dcjax.evaluate import fixed_or_random_policy, make_evaluator
+from dcjax.evaluate import fixed_or_random_policy, make_evaluator, switch_policy
 from envs_jax.fisheries import Fisheries, FisheriesParams, mate, multi_boat, single_boat
 
 ENV = Fisheries()
@@ -220,3 +220,21 @@ def test_params_survive_jit_and_vmap():
     keys = jax.random.split(jax.random.key(0), 2)
     obs, state = jax.jit(jax.vmap(ENV.reset))(keys, batch)
     assert obs.shape == (2, 10)
+
+
+def test_switch_policy_scores_each_policy_as_its_own_evaluator():
+    p = single_boat()
+    space = ENV.action_space(p)
+    fixed = fixed_or_random_policy(space)
+    threshold = lambda key, obs, level: jnp.where(obs < level, 3, 2).astype(jnp.int32)
+    both = make_evaluator(ENV, p, switch_policy(fixed, threshold), 64, 30)
+    for index, thetas, alone in (
+        (0, (jnp.int32(-1), jnp.float32(0.0)), make_evaluator(ENV, p, fixed, 64, 30)),
+        (0, (jnp.int32(1), jnp.float32(0.0)), make_evaluator(ENV, p, fixed, 64, 30)),
+        (1, (jnp.int32(0), jnp.float32(0.45)), make_evaluator(ENV, p, threshold, 64, 30)),
+    ):
+        got = both(jax.random.key(4), (jnp.int32(index), thetas))
+        want = alone(jax.random.key(4), thetas[index])
+        np.testing.assert_array_equal(got.scores, want.scores)
+    with pytest.raises(ValueError, match="at least one"):
+        switch_policy()
