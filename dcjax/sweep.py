@@ -9,10 +9,12 @@ over several GPUs (or several hosts after ``jax.distributed.initialize()``).
 :func:`run` drives the chunks of the training scan from Python, for a progress bar, a CSV of
 the metrics after every chunk, and checkpoints from which an interrupted sweep resumes to the
 same result as an uninterrupted one. :func:`train` is the whole sweep as one jitted program.
+:func:`compile_ahead` compiles a later sweep's programs while the current one trains.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import csv
 import dataclasses
 import functools
@@ -121,6 +123,44 @@ def program(fn, num_runs: int, mode: str = "map", donate: bool = False):
             per_device, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False
         )
     return jax.jit(per_device, donate_argnums=0 if donate else ()), mesh
+
+
+# One worker: compiles already use both cores of a small machine, so two at once gain nothing
+# (measured); what pays is compiling while another sweep executes.
+_AHEAD = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="dcjax-compile")
+
+
+def compile_ahead(
+    trainer: Trainer, keys: jax.Array, hparams: HParams, mode: str = "map"
+) -> concurrent.futures.Future:
+    """Compile a sweep's programs (``init`` and ``chunk``) on a background thread.
+
+    A later :func:`run` with arguments of the same shapes and ``mode`` finds them compiled, so
+    their compilation overlaps whatever runs meanwhile, e.g. another sweep's training
+    (measured on 2 cores: a 10-boat program compiled during another's 10 s of training, 28.7 s
+    one after the other, 22.1 s overlapped). Only shapes matter: ``hparams`` may hold
+    placeholders of the real values' structure. Compilations queue and run one at a time.
+    Call ``.result()`` on the returned future before that ``run`` (a run started earlier
+    compiles the programs again); it re-raises any error of the compilation.
+    """
+    if mode not in MODES:
+        raise ValueError(f"invalid mode={mode!r}: one of {MODES}")
+    num_runs = keys.shape[0]
+
+    def work():
+        init, mesh = program(trainer.init, num_runs, mode)
+        chunk, _ = program(trainer.chunk, num_runs, mode, donate=True)
+        keys_p, hp = _place(keys, mesh), _place(hparams, mesh)
+        init.lower(keys_p, hp).compile()
+        state = jax.eval_shape(init, keys_p, hp)
+        if mesh is not None:  # the state as init returns it: split over the runs axis
+            shard = NamedSharding(mesh, PartitionSpec("runs"))
+            state = jax.tree.map(
+                lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=shard), state
+            )
+        chunk.lower(state, hp).compile()
+
+    return _AHEAD.submit(work)
 
 
 @dataclasses.dataclass

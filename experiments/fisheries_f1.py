@@ -228,12 +228,114 @@ def figure(
     }
     optimum = refs["dp_stationary"]
 
-    # -- baselines, the single-boat network, then max-sum: every baseline and max-sum policy
-    # in one evaluator (one program): theta = (0, (share index or -1, -)) or (1, (-, network))
     local = single_boat()
     single_q = single_network(local)
     q_single_per_boat = per_boat_single_q(single_q)
     blank = blank_params(single_q)  # where a run or policy has no single network
+
+    # -- the learned methods on the 10-boat problem: three programs -------------------------
+    # Per-boat networks on the full state: decomposed DQN's Q, and the corrections' delta
+    # (whose output layers start at zero, so a correction starts from its low-fidelity policy).
+    per_boat = per_agent_qmodel(obs0, n, n_actions, dqn.FISHERIES_HIDDEN)
+    delta_net = per_agent_qmodel(obs0, n, n_actions, dqn.FISHERIES_HIDDEN, zero_head=True)
+    correction_cfg = dqn.fisheries_config(
+        preset["correction"], num_envs=num_envs, eval_every=preset["eval_every"]
+    )
+    dqn_cfg = dqn.fisheries_config(
+        preset["dqn"], num_envs=num_envs, eval_every=preset["eval_every"]
+    )
+    # The corrections: of each seed's own frozen single network (max-sum prior) and of the DP
+    # Q-table of the local problem (model-based prior), each without and with the
+    # regulariser; one program, as the prior and lambda are hyperparameters.
+    model1 = planning.build(local, grid)
+    q_table = planning.q_table_fn(model1, planning.solve_stationary(model1).q)
+    dp_prior = corrections.per_agent_q_lo(q_table, local_values)
+    priors = corrections.switch_q_lo(q_single_per_boat, lambda obs, _: dp_prior(obs))
+    corrected = swept_correction(priors, delta_net, {"prior": jnp.int32(0), "params": blank})
+
+    def correction_variants(single_params):
+        """[(name, HParams per seed, samples, extra wall time)]; ``single_params`` None: blanks
+        of their shapes (enough to compile)."""
+        nets = single_params or [blank] * len(run_seeds)
+        return [
+            (
+                name,
+                [
+                    correction_hparams(lam, {"prior": jnp.int32(prior), "params": p})
+                    for p in (nets if prior == 0 else [blank] * len(run_seeds))
+                ],
+                preset["correction"] + (preset["single"] if prior == 0 else 0),
+                single_wall if prior == 0 else 0.0,
+            )
+            for name, (prior, lam) in CORRECTIONS.items()
+        ]
+
+    hp_plain = [dqn.FISHERIES_HPARAMS] * len(run_seeds)
+    boats_vdn = vdn.vdn_agents(jnp.zeros(1), local_values, n_actions, dqn.FISHERIES_HIDDEN)
+    single_wall = 0.0
+    programs = {  # name -> (trainer, variants(single params))
+        "corrections": (
+            dqn.make_train(correction_cfg, env, corrected, params),
+            correction_variants,
+        ),
+        "decomposed_dqn": (
+            dqn.make_train(dqn_cfg, GlobalReward(env), per_boat, params, eval_env=env),
+            lambda _: [("decomposed_dqn", hp_plain, preset["dqn"], 0.0)],
+        ),
+        "vdn": (
+            dqn.make_train(dqn_cfg, env, boats_vdn, params),
+            lambda _: [("vdn", hp_plain, preset["dqn"], 0.0)],
+        ),
+    }
+
+    def todo(variants):
+        return [v for v in variants if v[0] not in results]
+
+    def sweep_inputs(variants):
+        """The seeds and stacked HParams of one sweep over ``variants`` x seeds."""
+        return run_seeds * len(variants), sweep.stack([h for _, hps, *_ in variants for h in hps])
+
+    # Their compilation runs in the background from here, overlapping the baselines, the
+    # single networks and then each other's training.
+    ahead = {}
+    for name, (trainer, variants) in programs.items():
+        if todo(variants(None)):
+            seeds_all, hp = sweep_inputs(todo(variants(None)))
+            ahead[name] = sweep.compile_ahead(trainer, sweep.run_keys(seeds_all), hp, "vmap")
+
+    def learned(name, single_params):
+        """Train a program's unfinished variants as one sweep, then record each method."""
+        trainer, variants = programs[name]
+        pending = todo(variants(single_params))
+        if not pending:
+            return
+        ahead[name].result()
+        t0 = time.perf_counter()
+        settings = [{"seed": s} for s in run_seeds]
+        seeds_all, hp = sweep_inputs(pending)
+        res = run_sweep(
+            trainer,
+            seeds_all,
+            hp,
+            [{"method": m, **s} for m, *_ in pending for s in settings],
+            out,
+            f"f1_{pending[0][0]}",
+            mode="vmap",  # about 2x faster than map here; deterministic for a given sweep
+        )
+        wall = (time.perf_counter() - t0) / len(pending)
+        for j, (method, _, samples, extra_wall) in enumerate(pending):
+            part = res.select(list(range(j * len(run_seeds), (j + 1) * len(run_seeds))))
+            network = {"method": method, "hidden": list(dqn.FISHERIES_HIDDEN), "boats": n}
+            save_policies(part, trainer, settings, out, f"f1_{method}", network)
+            results[method] = _summary(
+                part.final("eval_score"), samples, extra_wall + wall, optimum
+            )
+            results[method]["curve_mean"] = np.mean(part.metrics["eval_score"], axis=0).tolist()
+            results[method]["curve_samples"] = part.metrics["samples"][0].tolist()
+        save(refs)
+
+    # -- baselines, the single-boat network, then max-sum: every baseline and max-sum policy
+    # in one evaluator (one program): theta = (0, (share index or -1, -)) or (1, (-, network))
     max_sum_policy = lambda k, obs, lo: fusion.joint_argmax(q_single_per_boat(obs, lo))
     run_policy = make_evaluator(
         env,
@@ -253,7 +355,6 @@ def figure(
     save(refs)
 
     single_params = None
-    single_wall = 0.0
     if any(m not in results for m in ("max_sum", *CORRECTED_SINGLE)):
         _, single_res, single_params, single_wall = single_networks(
             preset, num_envs, run_seeds, out, "f1_single"
@@ -275,81 +376,8 @@ def figure(
         )
         save(refs)
 
-    # Per-boat networks on the full state: decomposed DQN's Q, and the corrections' delta
-    # (whose output layers start at zero, so a correction starts from its low-fidelity policy).
-    per_boat = per_agent_qmodel(obs0, n, n_actions, dqn.FISHERIES_HIDDEN)
-    delta_net = per_agent_qmodel(obs0, n, n_actions, dqn.FISHERIES_HIDDEN, zero_head=True)
-    correction_cfg = dqn.fisheries_config(
-        preset["correction"], num_envs=num_envs, eval_every=preset["eval_every"]
-    )
-    dqn_cfg = dqn.fisheries_config(
-        preset["dqn"], num_envs=num_envs, eval_every=preset["eval_every"]
-    )
-
-    def learned(variants, trainer):
-        """Train ``variants`` = [(method name, HParams per seed, samples, extra wall time)] of
-        one Q-model as one sweep (one program to compile), then record each method; finished
-        methods are skipped."""
-        todo = [v for v in variants if v[0] not in results]
-        if not todo:
-            return
-        t0 = time.perf_counter()
-        settings = [{"seed": s} for s in run_seeds]
-        res = run_sweep(
-            trainer,
-            run_seeds * len(todo),
-            sweep.stack([h for _, hps, _, _ in todo for h in hps]),
-            [{"method": name, **s} for name, *_ in todo for s in settings],
-            out,
-            f"f1_{todo[0][0]}",
-            mode="vmap",  # about 2x faster than map here; deterministic for a given sweep
-        )
-        wall = (time.perf_counter() - t0) / len(todo)
-        for j, (name, _, samples, extra_wall) in enumerate(todo):
-            part = res.select(list(range(j * len(run_seeds), (j + 1) * len(run_seeds))))
-            network = {"method": name, "hidden": list(dqn.FISHERIES_HIDDEN), "boats": n}
-            save_policies(part, trainer, settings, out, f"f1_{name}", network)
-            results[name] = _summary(part.final("eval_score"), samples, extra_wall + wall, optimum)
-            results[name]["curve_mean"] = np.mean(part.metrics["eval_score"], axis=0).tolist()
-            results[name]["curve_samples"] = part.metrics["samples"][0].tolist()
-        save(refs)
-
-    # -- the corrections: of each seed's own frozen single network (max-sum prior) and of the
-    # DP Q-table of the local problem (model-based prior), each without and with the
-    # regulariser. One program: the prior and lambda are hyperparameters -------------------
-    model1 = planning.build(local, grid)
-    q_table = planning.q_table_fn(model1, planning.solve_stationary(model1).q)
-    dp_prior = corrections.per_agent_q_lo(q_table, local_values)
-    priors = corrections.switch_q_lo(q_single_per_boat, lambda obs, _: dp_prior(obs))
-    lo_params = {
-        0: single_params or [blank] * len(run_seeds),  # None when every max-sum run is done
-        1: [blank] * len(run_seeds),
-    }
-    corrected = swept_correction(priors, delta_net, {"prior": jnp.int32(0), "params": blank})
-    learned(
-        [
-            (
-                name,
-                [
-                    correction_hparams(lam, {"prior": jnp.int32(prior), "params": p})
-                    for p in lo_params[prior]
-                ],
-                preset["correction"] + (preset["single"] if prior == 0 else 0),
-                single_wall if prior == 0 else 0.0,
-            )
-            for name, (prior, lam) in CORRECTIONS.items()
-        ],
-        dqn.make_train(correction_cfg, env, corrected, params),
-    )
-
-    # -- decomposed DQN (global reward) and VDN -----------------------------------------------
-    hp_plain = [dqn.FISHERIES_HPARAMS] * len(run_seeds)
-    decomposed = dqn.make_train(dqn_cfg, GlobalReward(env), per_boat, params, eval_env=env)
-    learned([("decomposed_dqn", hp_plain, preset["dqn"], 0.0)], decomposed)
-    boats_vdn = vdn.vdn_agents(jnp.zeros(1), local_values, n_actions, dqn.FISHERIES_HIDDEN)
-    learned(
-        [("vdn", hp_plain, preset["dqn"], 0.0)], dqn.make_train(dqn_cfg, env, boats_vdn, params)
-    )
+    for name in programs:
+        learned(name, single_params)
 
     payload = save(refs)
     plot(payload, out / "fisheries.png")

@@ -3,6 +3,7 @@ determinism, sweeps (seeds, devices), chunked runs, checkpoints and resumption."
 
 from __future__ import annotations
 
+import logging
 import os
 import subprocess
 import sys
@@ -193,6 +194,22 @@ def test_chunked_run_equals_one_program_and_resumes_identically(tmp_path):
     np.testing.assert_allclose(resumed.metrics["eval_score"], whole_metrics["eval_score"])
     lines = log.read_text().splitlines()
     assert len(lines) == 1 + 2 * 3 and lines[0].startswith("run,seed,chunk,")
+
+
+def test_compile_ahead_compiles_what_run_then_uses(caplog):
+    trainer = _small_trainer(total=4000, chunk=2000)
+    seeds, hp, settings = sweep.grid(dqn.HParams(lr=1e-3), 2)
+    keys = sweep.run_keys(seeds)
+    placeholder = sweep.stack([dqn.HParams(lr=0.5)] * 2)  # only the shapes matter
+    sweep.compile_ahead(trainer, keys, placeholder, mode="vmap").result()
+    with jax.log_compiles(), caplog.at_level(logging.WARNING):
+        res = sweep.run(trainer, keys, hp, settings=settings, progress=False, mode="vmap")
+    compiled = [r.getMessage() for r in caplog.records if "XLA compilation" in r.getMessage()]
+    assert not [m for m in compiled if "jit(chunk)" in m or "jit(init)" in m], compiled
+    whole, _ = sweep.train(trainer, keys, hp, mode="vmap")
+    np.testing.assert_array_equal(np.asarray(res.state.params), np.asarray(whole.params))
+    with pytest.raises(ValueError, match="mode="):
+        sweep.compile_ahead(trainer, keys, hp, mode="pmap")
 
 
 def test_checkpoint_refuses_a_different_architecture(tmp_path):
