@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import matplotlib
 
 matplotlib.use("Agg")
@@ -175,17 +176,34 @@ def run(out: Path, preset_name: str = "full") -> dict:
         ]
         return {"samples": budget, "per_seed": per_seed, "wall_time_s": wall, **more}
 
-    # -- the single networks, each budget once -----------------------------------------------
+    # -- the trainers: the three on the full problem compile in the background while the single
+    # networks train (their placeholders have the real values' shapes) --------------------------
     singles = results.setdefault("single", {})
     needed = single_budgets(preset)
     single_trainer = cm.trainer("single", cm.learner_config(preset, max(needed)))
+    model, _ = cm.single_model()
+    template = jax.eval_shape(model.init, jax.random.key(0))
+    blank = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), template)
+    c = preset["correction"]
+    full_trainers = {
+        "maxmin_correction": cm.trainer("maxmin_correction", cm.learner_config(preset, c), blank),
+        **{
+            m: cm.trainer(m, cm.learner_config(preset, max(preset["budgets"])))
+            for m in ("dqn", "vdn")
+        },
+    }
+    ahead = {}
+    for method, trainer in full_trainers.items():
+        if any(f"{method}@{b}" not in results for b in preset["budgets"]):
+            lo = blank if method == "maxmin_correction" else None
+            hp = sweep.stack([cm.hparams(*SCHEDULES[method], lo)] * len(seeds))
+            ahead[method] = sweep.compile_ahead(trainer, sweep.run_keys(seeds), hp, "vmap")
+
     for b in needed:
         if str(b) not in singles:
             _, wall, paths = sweep_budget("single", single_trainer, b, SCHEDULES["single"])
             singles[str(b)] = {"checkpoints": paths, "wall_time_s": wall}
             save()
-    model, _ = cm.single_model()
-    template = jax.eval_shape(model.init, jax.random.key(0))
 
     def single_params(b: int) -> list:
         return [checkpoint.restore(out / p, template)[0] for p in singles[str(b)]["checkpoints"]]
@@ -212,16 +230,13 @@ def run(out: Path, preset_name: str = "full") -> dict:
         save()
 
     # -- the correction on the single network of B - c samples -------------------------------
-    c = preset["correction"]
-    correction_trainer = None
+    correction_trainer = full_trainers["maxmin_correction"]
     for b in preset["budgets"]:
         name = f"maxmin_correction@{b}"
         if name in results:
             continue
         lo = single_params(b - c)
-        correction_trainer = correction_trainer or cm.trainer(
-            "maxmin_correction", cm.learner_config(preset, c), lo[0]
-        )
+        ahead["maxmin_correction"].result()
         frozen = [{"lo_checkpoint": Path(p).name} for p in singles[str(b - c)]["checkpoints"]]
         result, wall, paths = sweep_budget(
             "maxmin_correction", correction_trainer, c, SCHEDULES["maxmin_correction"], lo, frozen
@@ -240,14 +255,12 @@ def run(out: Path, preset_name: str = "full") -> dict:
 
     # -- DQN and VDN on the full problem -------------------------------------------------------
     for method in ("dqn", "vdn"):
-        trainer = None
+        trainer = full_trainers[method]
         for b in preset["budgets"]:
             name = f"{method}@{b}"
             if name in results:
                 continue
-            trainer = trainer or cm.trainer(
-                method, cm.learner_config(preset, max(preset["budgets"]))
-            )
+            ahead[method].result()
             result, wall, paths = sweep_budget(method, trainer, b, SCHEDULES[method])
             results[name] = learned_record(result, b, wall, paths, schedule=SCHEDULES[method])
             save()
