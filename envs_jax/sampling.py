@@ -14,7 +14,7 @@ What this module does instead, keeping the distribution exact:
 * **Vectorisation.** Every lane first tries the cheap squeeze of attempt 0 (about 78% accept
   there at means of hundreds and more; fewer at small means). The rest are compacted into a
   buffer of a quarter of the lanes where the full test and further attempts run, so that the
-  expensive path costs a fraction of the batch. A ``jax.custom_batching``
+  expensive path costs a fraction of the batch. Each sampler is a primitive whose batching
   rule hands the whole vmapped batch to this routine, so it works per environment in user code.
 * **Randomness.** The uniforms of attempt ``j`` of lane ``r`` are a counter-based hash of
   (two words drawn from the caller's JAX key, r, j): the same key gives the same sample whether
