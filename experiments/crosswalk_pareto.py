@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import matplotlib
 
 matplotlib.use("Agg")
@@ -32,7 +33,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from dcjax import checkpoint, sweep  # noqa: E402
+from dcjax import checkpoint, dqn, sweep  # noqa: E402
 from envs_jax import crosswalk as cw  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
 from experiments.common import machine, positive_int, write_json  # noqa: E402
@@ -223,15 +224,47 @@ def run(out: Path, preset_name: str = "full", configs: int | None = None) -> dic
         write_json(path, payload)
         return payload
 
-    def train(method: str, samples: int, lo: list | None = None, extra: list | None = None):
-        config = cm.learner_config(preset, samples)
-        trainer = cm.trainer(method, config, None if lo is None else lo[0])
-        hp = sweep.stack(
+    # The trainers, built once. The corrections' on a placeholder of the single network's
+    # shapes (each run's own network is in HParams.q); the three programs on the full problem
+    # compile in the background while the single networks train.
+    model, _ = cm.single_model()
+    template = jax.eval_shape(model.init, jax.random.key(0))
+    blank = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), template)
+    samples_of = {
+        "single": preset["single"],
+        "maxsum_correction": preset["correction"],
+        "maxmin_correction": preset["correction"],
+        "dqn": preset["dqn"],
+    }
+    trainers = {
+        m: cm.trainer(m, cm.learner_config(preset, n), blank if "correction" in m else None)
+        for m, n in samples_of.items()
+    }
+
+    def stacked_hparams(lo: list | None) -> dqn.HParams:
+        return sweep.stack(
             [
                 cm.hparams(c["exploration_fraction"], c["eps_end"], None if lo is None else lo[k])
                 for k, c in enumerate(search)
             ]
         )
+
+    ahead = {
+        m: sweep.compile_ahead(
+            trainers[m],
+            sweep.run_keys(seeds),
+            stacked_hparams([blank] * len(seeds) if "correction" in m else None),
+            "vmap",
+        )
+        for m in ("maxsum_correction", "maxmin_correction", "dqn")
+        if m not in methods
+    }
+
+    def train(method: str, lo: list | None = None, extra: list | None = None):
+        samples, trainer = samples_of[method], trainers[method]
+        hp = stacked_hparams(lo)
+        if method in ahead:
+            ahead[method].result()
         t0 = time.perf_counter()
         result = run_sweep(
             trainer, seeds, hp, settings, out, f"pareto_{method}", resume_state=False, mode="vmap"
@@ -260,15 +293,13 @@ def run(out: Path, preset_name: str = "full", configs: int | None = None) -> dic
 
     def single_params() -> list:
         """Each configuration's single network, from its checkpoint (also after a resume)."""
-        model, _ = cm.single_model()
-        template = jax.eval_shape(model.init, jax.random.key(0))
         return [
             checkpoint.restore(out / r["checkpoint"], template)[0]
             for r in methods["single"]["runs"]
         ]
 
     if "single" not in methods:
-        train("single", preset["single"])
+        train("single")
     lo = single_params()
 
     key = jax.random.key(2019)
@@ -303,9 +334,9 @@ def run(out: Path, preset_name: str = "full", configs: int | None = None) -> dic
             frozen = [
                 {"lo_checkpoint": Path(r["checkpoint"]).name} for r in methods["single"]["runs"]
             ]
-            train(method, preset["correction"], lo, frozen)
+            train(method, lo, frozen)
     if "dqn" not in methods:
-        train("dqn", preset["dqn"])
+        train("dqn")
     payload = save()
     plot(payload, out / "pareto.png")
     return payload
