@@ -30,7 +30,7 @@ from jax.flatten_util import ravel_pytree
 
 from dcjax import replay
 from dcjax.evaluate import action_shape, rollout
-from dcjax.networks import QModel
+from dcjax.networks import QModel, zero_params
 from envs_jax.core import Environment
 from envs_jax.wrappers import EpisodeStatistics
 
@@ -260,8 +260,7 @@ def make_train(
     # The learner keeps the trainable parameters as one flat vector: Adam, clipping, target
     # copies and masking then run as a few wide operations instead of one per layer array
     # (measured: that per-array overhead dominated small networks on the CPU).
-    shapes = jax.eval_shape(qmodel.init, jax.random.key(0))
-    _, unravel = ravel_pytree(jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes))
+    _, unravel = ravel_pytree(zero_params(qmodel))
 
     def apply_flat(flat, obs, hyper):
         return qmodel.apply(unravel(flat), obs, hyper)

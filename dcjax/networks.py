@@ -87,6 +87,13 @@ class QNetwork(nn.Module):
         return dueling(value, advantage)
 
 
+def zero_params(qmodel: QModel) -> Any:
+    """Zeros in the structure, shapes and dtypes of ``qmodel.init``'s parameters (no random
+    initialisation is run): a template, or a placeholder where only shapes matter."""
+    shapes = jax.eval_shape(qmodel.init, jax.random.key(0))
+    return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+
+
 def dueling(value: jax.Array, advantage: jax.Array) -> jax.Array:
     """``V + A - mean(A)`` over the last axis (the identifiable dueling aggregation)."""
     return value + advantage - jnp.mean(advantage, axis=-1, keepdims=True)

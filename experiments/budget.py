@@ -27,7 +27,6 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import matplotlib
 
 matplotlib.use("Agg")
@@ -35,6 +34,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from dcjax import checkpoint, sweep  # noqa: E402
+from dcjax.networks import zero_params  # noqa: E402
 from envs_jax import crosswalk as cw  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
 from experiments.common import machine, mean_stderr, write_json  # noqa: E402
@@ -182,8 +182,7 @@ def run(out: Path, preset_name: str = "full") -> dict:
     needed = single_budgets(preset)
     single_trainer = cm.trainer("single", cm.learner_config(preset, max(needed)))
     model, _ = cm.single_model()
-    template = jax.eval_shape(model.init, jax.random.key(0))
-    blank = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), template)
+    blank = zero_params(model)  # also the template of the single networks' checkpoints
     c = preset["correction"]
     full_trainers = {
         "maxmin_correction": cm.trainer("maxmin_correction", cm.learner_config(preset, c), blank),
@@ -206,7 +205,7 @@ def run(out: Path, preset_name: str = "full") -> dict:
             save()
 
     def single_params(b: int) -> list:
-        return [checkpoint.restore(out / p, template)[0] for p in singles[str(b)]["checkpoints"]]
+        return [checkpoint.restore(out / p, blank)[0] for p in singles[str(b)]["checkpoints"]]
 
     # -- the max-min decomposition ------------------------------------------------------------
     evaluate = None

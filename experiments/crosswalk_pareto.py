@@ -25,7 +25,6 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import matplotlib
 
 matplotlib.use("Agg")
@@ -34,6 +33,7 @@ import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from dcjax import checkpoint, dqn, sweep  # noqa: E402
+from dcjax.networks import zero_params  # noqa: E402
 from envs_jax import crosswalk as cw  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
 from experiments.common import machine, positive_int, write_json  # noqa: E402
@@ -228,8 +228,7 @@ def run(out: Path, preset_name: str = "full", configs: int | None = None) -> dic
     # shapes (each run's own network is in HParams.q); the three programs on the full problem
     # compile in the background while the single networks train.
     model, _ = cm.single_model()
-    template = jax.eval_shape(model.init, jax.random.key(0))
-    blank = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), template)
+    blank = zero_params(model)  # also the template of the single networks' checkpoints
     samples_of = {
         "single": preset["single"],
         "maxsum_correction": preset["correction"],
@@ -294,8 +293,7 @@ def run(out: Path, preset_name: str = "full", configs: int | None = None) -> dic
     def single_params() -> list:
         """Each configuration's single network, from its checkpoint (also after a resume)."""
         return [
-            checkpoint.restore(out / r["checkpoint"], template)[0]
-            for r in methods["single"]["runs"]
+            checkpoint.restore(out / r["checkpoint"], blank)[0] for r in methods["single"]["runs"]
         ]
 
     if "single" not in methods:

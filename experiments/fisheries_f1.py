@@ -39,7 +39,7 @@ import numpy as np  # noqa: E402
 
 from dcjax import corrections, dqn, fusion, planning, sweep, vdn  # noqa: E402
 from dcjax.evaluate import fixed_or_random_policy, make_evaluator, switch_policy  # noqa: E402
-from dcjax.networks import per_agent_qmodel  # noqa: E402
+from dcjax.networks import per_agent_qmodel, zero_params  # noqa: E402
 from envs_jax.fisheries import Fisheries, multi_boat, single_boat  # noqa: E402
 from envs_jax.wrappers import GlobalReward  # noqa: E402
 from experiments.common import machine, mean_stderr, write_json  # noqa: E402
@@ -124,12 +124,6 @@ def single_network(local):
     from experiments.fisheries import single_boat_network
 
     return single_boat_network(local)[0]
-
-
-def blank_params(qmodel):
-    """Zero parameters of ``qmodel``'s structure: a placeholder where a run needs none."""
-    shapes = jax.eval_shape(qmodel.init, jax.random.key(0))
-    return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
 
 
 def single_networks(preset: dict, num_envs: int, seeds: list[int], out: Path, name: str):
@@ -231,7 +225,7 @@ def figure(
     local = single_boat()
     single_q = single_network(local)
     q_single_per_boat = per_boat_single_q(single_q)
-    blank = blank_params(single_q)  # where a run or policy has no single network
+    blank = zero_params(single_q)  # where a run or policy has no single network
 
     # -- the learned methods on the 10-boat problem: three programs -------------------------
     # Per-boat networks on the full state: decomposed DQN's Q, and the corrections' delta
@@ -299,8 +293,8 @@ def figure(
     # single networks and then each other's training.
     ahead = {}
     for name, (trainer, variants) in programs.items():
-        if todo(variants(None)):
-            seeds_all, hp = sweep_inputs(todo(variants(None)))
+        if pending := todo(variants(None)):
+            seeds_all, hp = sweep_inputs(pending)
             ahead[name] = sweep.compile_ahead(trainer, sweep.run_keys(seeds_all), hp, "vmap")
 
     def learned(name, single_params):
