@@ -121,6 +121,18 @@ class Environment(Generic[State, Params]):
     def action_space(self, params: Params) -> Discrete | MultiDiscrete:
         raise NotImplementedError  # pragma: no cover
 
+    def reset_where(
+        self, key: jax.Array, done: jax.Array, params: Params
+    ) -> tuple[jax.Array, State]:
+        """``reset(key, params)`` where ``done``; anything elsewhere (it is discarded).
+
+        The hook of ``step_autoreset``, which under vmap computes a reset for every environment
+        at every step. An environment whose reset is costly overrides it to skip the work of
+        the environments that go on, returning exactly ``reset(key, params)`` where ``done``.
+        """
+        del done
+        return self.reset(key, params)
+
     def step_autoreset(
         self, key: jax.Array, state: State, action: jax.Array, params: Params
     ) -> tuple[jax.Array, State, jax.Array, jax.Array, jax.Array, dict[str, jax.Array]]:
@@ -134,7 +146,7 @@ class Environment(Generic[State, Params]):
             key_step, state, action, params
         )
         done = jnp.logical_or(terminated, truncated)
-        reset_obs, reset_state = self.reset(key_reset, params)
+        reset_obs, reset_state = self.reset_where(key_reset, done, params)
         choose = lambda new, old: jnp.where(done, new, old)
         state_out = jax.tree.map(choose, reset_state, next_state)
         obs_out = choose(reset_obs, obs)

@@ -136,8 +136,15 @@ class Fisheries(Environment[FisheriesState, FisheriesParams]):
         return multi_boat()
 
     def reset(self, key: jax.Array, params: FisheriesParams):
+        return self.reset_where(key, jnp.bool_(True), params)
+
+    def reset_where(self, key: jax.Array, done: jax.Array, params: FisheriesParams):
+        # Where the episode goes on, spread no fish: the samplers settle a zero total at once,
+        # so the initial spread costs a fraction of a full one (about 2% of episodes end per
+        # step). Where done, this is exactly ``reset``: a lane's sample depends on its key alone.
         total = jnp.floor(jnp.asarray(params.initial_population, jnp.float32)).astype(jnp.int32)
-        fish = sampling.multinomial_equal(key, total, params.n_boats, params.sampler)
+        total = jnp.where(done, total, 0)
+        fish = sampling.multinomial_equal(key, total, params.n_boats, params.sampler, sparse=True)
         state = FisheriesState(fish=fish, season=jnp.int32(0))
         return self.observe(state, params), state
 

@@ -42,7 +42,8 @@ _INVERSION_TERMS = 48  # mean < 10: P(X >= 48) < 1e-17, far below float32 resolu
 _SMALL_MEAN = 10.0
 _FULL_WIDTH_ATTEMPTS = 4  # unrolled in the slow-path buffer; each rejects about 12% of the time
 _MIN_BUFFER = 64
-_BUFFER_DIVISOR = 4
+_BUFFER_FRACTION = 0.25
+_SPARSE_BUFFER_FRACTION = 1 / 32
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
@@ -145,12 +146,15 @@ def binomial_log_pmf(k: jax.Array, n: jax.Array, p: jax.Array) -> jax.Array:
 # The rejection driver: a cheap squeeze for all lanes, the full test for a compacted remainder
 
 
-def _buffer_size(lanes: int) -> int:
-    """Lanes of the slow-path buffer: a quarter, above the ~22% that attempt 0's squeeze
-    rejects at the fisheries' means (measured; a batch with more small-mean lanes takes further
-    rounds). A third measured 2x slower on the fisheries step, a sixth 10% slower. Small
-    batches use every lane."""
-    return lanes if lanes <= 4 * _MIN_BUFFER else max(_MIN_BUFFER, lanes // _BUFFER_DIVISOR)
+def _buffer_size(lanes: int, fraction: float = _BUFFER_FRACTION) -> int:
+    """Lanes of the slow-path buffer, a multiple of 64: by default a quarter, above the ~22%
+    that attempt 0's squeeze rejects at the fisheries' means (measured; a batch with more
+    small-mean lanes takes further rounds). A sixth measured 10% slower on the fisheries step.
+    Batches where most lanes are empty (the masked reset) use 1/32. Small batches use every
+    lane."""
+    if lanes <= 4 * _MIN_BUFFER:
+        return lanes
+    return max(_MIN_BUFFER, -(-int(lanes * fraction) // _MIN_BUFFER) * _MIN_BUFFER)
 
 
 def _rejection_driver(
@@ -160,14 +164,16 @@ def _rejection_driver(
     propose: Callable[[dict, jax.Array, jax.Array], tuple[jax.Array, jax.Array]],
     accept: Callable[[dict, jax.Array, jax.Array, jax.Array], jax.Array],
     invert: Callable[[dict, jax.Array], jax.Array],
+    fraction: float = _BUFFER_FRACTION,
 ) -> jax.Array:
     """Run a transformed-rejection sampler over flat lanes.
 
     ``propose(consts, u, v) -> (k, squeezed)``: one proposal and its cheap squeeze test.
     ``accept(consts, k, u, v) -> accepted``: the full acceptance test of that proposal (the
     driver accepts ``squeezed | accepted``). ``invert(consts, u) -> k``: the inversion sampler for
-    lanes with ``consts["small"]``. All arrays are flat ``(lanes,)``. Returns the sample per
-    lane (float32, integer-valued).
+    lanes with ``consts["small"]``; lanes with ``consts["zero"]`` are known to be 0 and skip
+    both. All arrays are flat ``(lanes,)``. Returns the sample per lane (float32,
+    integer-valued).
 
     Attempt j of a lane always uses the uniforms of counters (2j, 2j + 1), so the result of a
     lane does not depend on how the lanes were batched. Every lane runs attempt 0's proposal
@@ -178,9 +184,10 @@ def _rejection_driver(
     """
     lanes = seed0.shape[0]
     small = consts["small"]
+    zero = consts["zero"]
     value, squeezed = propose(consts, _uniform(seed0, seed1, 0), _uniform(seed0, seed1, 1))
-    pending = ~squeezed | small
-    size = _buffer_size(lanes)
+    pending = (~squeezed | small) & ~zero
+    size = _buffer_size(lanes, fraction)
     counters = 2 * jnp.arange(_FULL_WIDTH_ATTEMPTS, dtype=jnp.uint32)
 
     def settle(sub, s0, s1, valid):
@@ -222,7 +229,7 @@ def _rejection_driver(
         return value.at[target].set(k_sub, mode="drop"), pending.at[target].set(False, mode="drop")
 
     value, _ = jax.lax.while_loop(lambda c: jnp.any(c[1]), round_body, (value, pending))
-    return value
+    return jnp.where(zero, 0.0, value)
 
 
 def _inversion(p0: jax.Array, ratios: jax.Array, u: jax.Array) -> jax.Array:
@@ -254,6 +261,7 @@ def _poisson_flat(seed0, seed1, lam):
         "b": b,
         "vr": 0.9277 - 3.6224 / (b - 2.0),
         "small": lam < _SMALL_MEAN,
+        "zero": lam <= 0.0,
     }
 
     def propose(c, u01, v):
@@ -281,7 +289,7 @@ def _poisson_flat(seed0, seed1, lam):
 # Binomial
 
 
-def _binomial_flat(seed0, seed1, n, p):
+def _binomial_flat(seed0, seed1, n, p, fraction=_BUFFER_FRACTION):
     n = n.astype(jnp.float32)
     p = p.astype(jnp.float32)
     flip = p > 0.5
@@ -296,7 +304,9 @@ def _binomial_flat(seed0, seed1, n, p):
         "b": b,
         "c": n * pp_safe + 0.5,
         "vr": 0.92 - 4.2 / b,
-        "small": (n * pp_safe < _SMALL_MEAN) | (pp <= 0.0),
+        "small": n * pp_safe < _SMALL_MEAN,
+        # Nothing to draw: an empty total (the fisheries' masked reset) or p = 0 or 1.
+        "zero": (n <= 0.0) | (pp <= 0.0),
     }
 
     def propose(c, u01, v):
@@ -324,8 +334,7 @@ def _binomial_flat(seed0, seed1, n, p):
         p0 = jnp.exp(n_c * jnp.log1p(-p_c))
         return jnp.minimum(_inversion(p0, ratios, u), n_c)
 
-    k = _rejection_driver(consts, seed0, seed1, propose, accept, invert)
-    k = jnp.where(pp <= 0.0, 0.0, k)
+    k = _rejection_driver(consts, seed0, seed1, propose, accept, invert, fraction)
     return jnp.where(flip, n - k, k)
 
 
@@ -390,7 +399,7 @@ def _poisson_normal_flat(seed0, seed1, lam):
     """Normal approximation with continuity correction for means >= 10 (NOT exact)."""
     lam = lam.astype(jnp.float32)
     approx = jnp.maximum(jnp.floor(lam + jnp.sqrt(lam) * _normal(seed0, seed1) + 0.5), 0.0)
-    small = lam < _SMALL_MEAN
+    small = (lam < _SMALL_MEAN) & (lam > 0.0)  # lam = 0 gives 0 either way
     return _with_small_exact(approx, small, lambda: _poisson_flat(seed0, seed1, lam))
 
 
@@ -401,13 +410,16 @@ def _binomial_normal_flat(seed0, seed1, n, p):
     mean = n * p
     sd = jnp.sqrt(n * p * (1.0 - p))
     approx = jnp.clip(jnp.floor(mean + sd * _normal(seed0, seed1) + 0.5), 0.0, n)
-    small = n * jnp.minimum(p, 1.0 - p) < _SMALL_MEAN
+    small = (n * jnp.minimum(p, 1.0 - p) < _SMALL_MEAN) & (n * p * (1.0 - p) > 0.0)
     return _with_small_exact(approx, small, lambda: _binomial_flat(seed0, seed1, n, p))
 
 
 _BATCHED = {
     ("poisson", "exact"): _make_batched("poisson", _poisson_flat),
     ("binomial", "exact"): _make_batched("binomial", _binomial_flat),
+    ("binomial_sparse", "exact"): _make_batched(
+        "binomial_sparse", functools.partial(_binomial_flat, fraction=_SPARSE_BUFFER_FRACTION)
+    ),
     ("poisson", "normal"): _make_batched("poisson_normal", _poisson_normal_flat),
     ("binomial", "normal"): _make_batched("binomial_normal", _binomial_normal_flat),
 }
@@ -439,13 +451,16 @@ def binomial(key: jax.Array, n: jax.Array, p: jax.Array, sampler: str = "exact")
 
 
 def multinomial_equal(
-    key: jax.Array, total: jax.Array, bins: int, sampler: str = "exact"
+    key: jax.Array, total: jax.Array, bins: int, sampler: str = "exact", sparse: bool = False
 ) -> jax.Array:
     """Spread ``total`` items over ``bins`` equally likely bins: exact Multinomial, int32 (bins,).
 
     Sequential conditionals: bin i receives Binomial(remaining, 1 / (bins - i)) of what bins
     0..i-1 left. The bins - 1 draws run as a ``lax.scan``, so the program holds one copy of the
     binomial sampler (its compile time dominates the fisheries step), with one lane per draw.
+
+    ``sparse=True`` sizes the sampler's slow-path buffer for batches where most totals are 0
+    (a masked reset); the samples are the same either way, only the cost differs.
     """
     if bins < 1:
         raise ValueError(f"bins must be >= 1, got {bins}")
@@ -454,12 +469,16 @@ def multinomial_equal(
         return total.reshape(1)
 
     words = _key_words(key)  # one threefry call; draw i hashes (words, i), not fold_in
+    # The normal approximation has no slow-path buffer to size.
+    binomial_fn = _BATCHED[
+        "binomial_sparse" if sparse and sampler == "exact" else "binomial", sampler
+    ]
 
     def draw(remaining, i):
         p = 1.0 / (bins - i).astype(jnp.float32)
         i = i.astype(_U32)
         words_i = jnp.stack([_triple32(words[:, 0] ^ _triple32(i + _GOLDEN)), words[:, 1] + i], 1)
-        k = _BATCHED["binomial", sampler](words_i, remaining.reshape(1, 1), p.reshape(1, 1))
+        k = binomial_fn(words_i, remaining.reshape(1, 1), p.reshape(1, 1))
         return remaining - k.reshape(()).astype(jnp.int32), k.reshape(()).astype(jnp.int32)
 
     last, counts = jax.lax.scan(draw, total, jnp.arange(bins - 1))

@@ -1,7 +1,7 @@
 """Generic wrappers of the environment protocol: k-Markov history and episode statistics.
 
 Both are environments themselves (same ``reset`` / ``step`` signatures), so they nest and
-inherit ``step_autoreset``: when an episode ends, the wrapper's own ``reset`` runs too, which is
+inherit ``step_autoreset``: when an episode ends, the wrapper's own reset runs too, which is
 what refills the history and zeroes the statistics of the next episode.
 """
 
@@ -26,7 +26,14 @@ class Wrapper(Environment):
         return self.env.default_params()
 
     def reset(self, key, params):
-        return self.env.reset(key, params)
+        return self.reset_where(key, jnp.bool_(True), params)
+
+    def reset_where(self, key, done, params):
+        # Wrappers reset through the inner ``reset_where``, so an environment's cheap masked
+        # reset survives wrapping; a subclass that customises ``reset`` alone keeps it.
+        if type(self).reset is not Wrapper.reset:
+            return self.reset(key, params)
+        return self.env.reset_where(key, done, params)
 
     def step(self, key, state, action, params):
         return self.env.step(key, state, action, params)
@@ -57,8 +64,8 @@ class KMarkov(Wrapper):
         super().__init__(env)
         self.k = k
 
-    def reset(self, key, params):
-        obs, inner = self.env.reset(key, params)
+    def reset_where(self, key, done, params):
+        obs, inner = self.env.reset_where(key, done, params)
         history = jnp.broadcast_to(obs[None], (self.k, *obs.shape))
         return history, HistoryState(inner=inner, history=history)
 
@@ -90,8 +97,8 @@ class EpisodeStatistics(Wrapper):
     fisheries score. Works per environment, so ``vmap`` it like any environment.
     """
 
-    def reset(self, key, params):
-        obs, inner = self.env.reset(key, params)
+    def reset_where(self, key, done, params):
+        obs, inner = self.env.reset_where(key, done, params)
         return obs, StatsState(inner, jnp.float32(0.0), jnp.int32(0))
 
     def step(self, key, state: StatsState, action, params):

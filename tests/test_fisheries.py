@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from dcjax.evaluate import fixed_or_random_policy, make_evaluator, switch_policy
 from envs_jax.fisheries import Fisheries, FisheriesParams, mate, multi_boat, single_boat
+from envs_jax.wrappers import EpisodeStatistics
 
 ENV = Fisheries()
 # Jitted once: eager execution of the samplers op by op is slow.
@@ -176,6 +177,22 @@ def test_autoreset_starts_a_new_episode():
             assert float(info["final_obs"].sum()) < 1.0
             return
     pytest.fail("greedy fishing should collapse within 10 seasons")
+
+
+def test_masked_reset_equals_reset_where_done():
+    # The cheap reset of step_autoreset must be exactly reset() for the episodes that end,
+    # through the wrappers too, and spread nothing elsewhere.
+    env = EpisodeStatistics(ENV)
+    p = multi_boat()
+    keys = jax.random.split(jax.random.key(8), 300)
+    done = jnp.arange(300) % 7 == 0
+    _, full = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, p)
+    where = jax.vmap(env.reset_where, in_axes=(0, 0, None))
+    _, masked = jax.jit(where)(keys, done, p)
+    fish_full, fish_masked = np.asarray(full.inner.fish), np.asarray(masked.inner.fish)
+    np.testing.assert_array_equal(fish_masked[np.asarray(done)], fish_full[np.asarray(done)])
+    assert np.all(fish_masked[~np.asarray(done)] == 0)
+    assert np.all(fish_full.sum(axis=1) == 150000)
 
 
 @pytest.mark.parametrize(

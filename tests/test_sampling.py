@@ -88,6 +88,28 @@ def test_same_key_same_sample_alone_or_batched():
     np.testing.assert_array_equal(np.asarray(nested).reshape(64, 10), np.asarray(batched))
 
 
+@pytest.mark.parametrize("sampler", ["exact", "normal"])
+def test_empty_draws_are_zero_and_sparse_multinomial_is_the_same(sampler):
+    keys = jax.random.split(jax.random.key(6), 400)
+    lam = jnp.where(jnp.arange(400) % 3 == 0, 0.0, jnp.linspace(0.0, 5000.0, 400))
+    out = jax.jit(jax.vmap(lambda k, x: sampling.poisson(k, x, sampler)))(keys, lam)
+    assert np.all(np.asarray(out)[np.asarray(lam) == 0] == 0)
+    n = jnp.where(jnp.arange(400) % 4 == 0, 0.0, 20000.0)
+    for p in (0.0, 0.3, 1.0):
+        draw = jax.jit(jax.vmap(lambda k, m, p=p: sampling.binomial(k, m, p, sampler)))
+        expect = {0.0: 0 * n, 0.3: None, 1.0: n}[p]
+        got = np.asarray(draw(keys, n))
+        assert np.all(got[np.asarray(n) == 0] == 0)
+        if expect is not None:
+            np.testing.assert_array_equal(got, np.asarray(expect))
+    total = jnp.where(jnp.arange(400) % 10 == 0, 150000, 0)
+    spread = lambda sparse: jax.jit(
+        jax.vmap(lambda k, t: sampling.multinomial_equal(k, t, 10, sampler, sparse=sparse))
+    )(keys, total)
+    np.testing.assert_array_equal(np.asarray(spread(True)), np.asarray(spread(False)))
+    assert np.all(np.asarray(spread(True)).sum(axis=1) == np.asarray(total))
+
+
 def test_log_pmfs_against_scipy():
     k = jnp.array([0.0, 1.0, 5.0, 14.0, 16.0, 980.0, 1000.0, 1100.0, 150.0])
     lam = jnp.float32(1000.0)
