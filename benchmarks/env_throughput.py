@@ -3,7 +3,9 @@
 ``python -m benchmarks.env_throughput --env fisheries|crosswalk --out DIR`` writes
 ``DIR/env_throughput_<env>.json``: for 1, 64, 1024 and 4096 parallel environments, uniformly
 random actions, auto-reset, the median of several timed runs of one jitted ``lax.scan``; beside
-it, in the same run, a plain NumPy one-environment-at-a-time loop of the same model.
+it, in the same run, a plain NumPy one-environment-at-a-time loop of the same model. The
+environments are split over the CPU cores, one JAX device each (``DCJAX_CPU_DEVICES=1`` for
+one device); each row records its device count.
 
 Fisheries runs the exact and the normal sampler; the crosswalk its training and evaluation
 configurations (10 pedestrian slots).
@@ -18,42 +20,62 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from dcjax.evaluate import action_shape
 from envs_jax import crosswalk, fisheries
 from envs_jax.core import Environment
-from experiments.common import machine, positive_int, write_json
+from experiments.common import machine, positive_int, use_all_cores, write_json
 
 
 def jax_throughput(env: Environment, params, num_envs: int, steps: int, repeats: int) -> dict:
+    """Environments split evenly over the devices where they divide (each device runs its
+    share as one vmapped scan; with ``use_cpu_cores``, one per CPU core)."""
+    devices = jax.devices()
+    if len(devices) < 2 or num_envs % len(devices):
+        devices = devices[:1]
+    local = num_envs // len(devices)
     space = env.action_space(params)
-    shape = (num_envs, *action_shape(space))
+    shape = (local, *action_shape(space))
     step = jax.vmap(env.step_autoreset, in_axes=(0, 0, 0, None))
 
-    @jax.jit
-    def run(key, params):
-        _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, num_envs), params)
+    def run_local(key, params):
+        key = key[0]  # this device's key
+        _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, local), params)
 
         def body(state, key_t):
             key_a, key_s = jax.random.split(key_t)
             action = jax.random.randint(key_a, shape, 0, space.n)
-            _, state, reward, *_ = step(jax.random.split(key_s, num_envs), state, action, params)
+            _, state, reward, *_ = step(jax.random.split(key_s, local), state, action, params)
             return state, reward.sum()
 
         _, rewards = jax.lax.scan(body, state, jax.random.split(key, steps))
-        return rewards.sum()
+        return rewards.sum(keepdims=True)
+
+    mesh = Mesh(np.asarray(devices), ("envs",))
+    run = jax.jit(
+        jax.shard_map(
+            run_local, mesh=mesh, in_specs=(P("envs"), P()), out_specs=P("envs"), check_vma=False
+        )
+    )
+    keys = lambda i: jax.device_put(
+        jax.random.split(jax.random.key(i), len(devices)), NamedSharding(mesh, P("envs"))
+    )
 
     t0 = time.perf_counter()
-    run(jax.random.key(0), params).block_until_ready()
+    run(keys(0), params).block_until_ready()
     compile_s = time.perf_counter() - t0
     times = []
     for i in range(repeats):
+        k = keys(i + 1)
         t0 = time.perf_counter()
-        run(jax.random.key(i + 1), params).block_until_ready()
+        run(k, params).block_until_ready()
         times.append(time.perf_counter() - t0)
     median = float(np.median(times))
     return {
         "num_envs": num_envs,
+        "devices": len(devices),
         "steps_per_env": steps,
         "median_s": median,
         "steps_per_s": num_envs * steps / median,
@@ -215,4 +237,5 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
+    use_all_cores()
     main()

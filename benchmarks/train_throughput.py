@@ -29,15 +29,18 @@ from dcjax.networks import mlp_qmodel
 from envs_jax import crosswalk as cw
 from envs_jax.fisheries import Fisheries, single_boat
 from envs_jax.wrappers import KMarkov
-from experiments.common import machine, positive_int, write_json
+from experiments.common import machine, positive_int, use_all_cores, write_json
 
 
 def _time_chunks(trainer, runs: int, mode: str, repeats: int) -> dict:
-    keys = sweep.run_keys(list(range(runs)))
-    hp = sweep.stack([dqn.HParams(lr=1e-4, exploration_fraction=0.5, eps_end=0.01)] * runs)
-    init, _ = sweep.program(trainer.init, runs, mode)
-    chunk, _ = sweep.program(trainer.chunk, runs, mode, donate=True)
-    state = init(keys, hp)
+    # As sweep.run: the runs padded to a multiple of the devices and split over them.
+    padded = sweep.padded_runs(runs)
+    keys = sweep.run_keys(list(range(padded)))
+    hp = sweep.stack([dqn.HParams(lr=1e-4, exploration_fraction=0.5, eps_end=0.01)] * padded)
+    init, mesh = sweep.program(trainer.init, padded, mode)
+    chunk, _ = sweep.program(trainer.chunk, padded, mode, donate=True)
+    hp = sweep.place(hp, mesh)
+    state = init(sweep.place(keys, mesh), hp)
     t0 = time.perf_counter()
     state, m = chunk(state, hp)
     jax.block_until_ready(m)
@@ -52,6 +55,8 @@ def _time_chunks(trainer, runs: int, mode: str, repeats: int) -> dict:
     samples = trainer.config.eval_every * runs
     return {
         "runs": runs,
+        "devices": 1 if mesh is None else mesh.size,
+        "runs_executed": padded,
         "mode": mode,
         "samples_per_chunk": samples,
         "median_chunk_s": median,
@@ -159,4 +164,5 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
+    use_all_cores()
     main()

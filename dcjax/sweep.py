@@ -3,8 +3,9 @@
 Every run gets its own key (so its own initialisation, exploration and environment noise) and
 its own :class:`~dcjax.dqn.HParams` (learning rate, exploration schedule, the Q-model's own
 hyperparameters): anything that changes no shape. The leading "runs" axis is sharded over all
-local devices with ``jax.sharding`` when it divides evenly, so the same code spreads a sweep
-over several GPUs (or several hosts after ``jax.distributed.initialize()``).
+local devices with ``jax.sharding`` (padded to a multiple of the device count), so the same
+code spreads a sweep over several GPUs (or several hosts after ``jax.distributed.initialize()``),
+or over the cores of a CPU made separate devices by :func:`use_cpu_cores`.
 
 :func:`run` drives the chunks of the training scan from Python, for a progress bar, a CSV of
 the metrics after every chunk, and checkpoints from which an interrupted sweep resumes to the
@@ -23,6 +24,7 @@ import itertools
 import os
 import tempfile
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -90,7 +92,74 @@ def _mesh(num_runs: int) -> Mesh | None:
     return Mesh(np.asarray(devices), ("runs",))
 
 
-def _place(tree, mesh: Mesh | None):
+def padded_runs(num_runs: int) -> int:
+    """The runs a sweep of ``num_runs`` executes: a multiple of the device count, so that the
+    runs axis splits evenly (5 runs on 2 devices execute 6, the last one twice)."""
+    devices = jax.device_count()
+    if devices < 2 or num_runs < 2:  # one run is not worth a copy
+        return num_runs
+    return -(-num_runs // devices) * devices
+
+
+def _pad(tree, num_runs: int, padded: int):
+    """Repeat the last run up to ``padded`` runs (the copies' results are dropped)."""
+    if padded == num_runs:
+        return tree
+    idx = np.concatenate([np.arange(num_runs), np.full(padded - num_runs, num_runs - 1)])
+    return jax.tree.map(lambda x: x[idx], tree)
+
+
+def _template(tree, num_runs: int):
+    """The shapes of the real runs of a padded sweep's ``jax.eval_shape`` output."""
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct((num_runs, *x.shape[1:]), x.dtype), tree)
+
+
+def _gather(tree, num_runs: int, mesh: Mesh | None):
+    """The real runs of a sweep's output; from several devices, on the host (NumPy arrays,
+    PRNG keys as key arrays).
+
+    A sharded output is fetched device by device rather than sliced on the devices: slicing
+    runs a collective, and several in flight can deadlock XLA's CPU devices, whose threads
+    wait for each other (measured: an abort after the rendezvous timeout on 2 cores).
+    """
+    if mesh is None:
+        return tree
+
+    def host(x):
+        if jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
+            data = np.asarray(jax.device_get(jax.random.key_data(x)))[:num_runs]
+            return jax.random.wrap_key_data(data, impl=jax.random.key_impl(x))
+        return np.asarray(jax.device_get(x))[:num_runs]
+
+    return jax.tree.map(host, tree)
+
+
+def use_cpu_cores(count: int | None = None) -> int:
+    """Make ``count`` CPU cores (default: all) separate JAX devices, so that sweeps spread
+    their runs over them (measured on 2 cores: 4 crosswalk runs vmapped, 31k samples/s on one
+    device, 59k on two). Call it before JAX's first computation; returns the device count.
+
+    Only for the CPU backend: with accelerators, or when JAX is already running with another
+    count, it changes nothing (a warning says so).
+    """
+    count = (os.cpu_count() or 1) if count is None else count
+    if not isinstance(count, int) or count < 1:
+        raise ValueError(f"invalid count={count!r}: needs an int >= 1")
+    try:
+        jax.config.update("jax_num_cpu_devices", count)
+    except RuntimeError:  # JAX's backends already exist
+        pass
+    if jax.default_backend() == "cpu" and jax.device_count() != count:
+        warnings.warn(
+            f"JAX already runs with {jax.device_count()} CPU device(s); use_cpu_cores({count}) "
+            "must come before the first JAX computation",
+            stacklevel=2,
+        )
+    return jax.device_count()
+
+
+def place(tree, mesh: Mesh | None):
+    """Split a tree with a leading runs axis over ``mesh`` (from :func:`program`), if any."""
     if mesh is None:
         return tree
     return jax.device_put(tree, NamedSharding(mesh, PartitionSpec("runs")))
@@ -146,11 +215,13 @@ def compile_ahead(
     if mode not in MODES:
         raise ValueError(f"invalid mode={mode!r}: one of {MODES}")
     num_runs = keys.shape[0]
+    padded = padded_runs(num_runs)
 
     def work():
-        init, mesh = program(trainer.init, num_runs, mode)
-        chunk, _ = program(trainer.chunk, num_runs, mode, donate=True)
-        keys_p, hp = _place(keys, mesh), _place(hparams, mesh)
+        init, mesh = program(trainer.init, padded, mode)
+        chunk, _ = program(trainer.chunk, padded, mode, donate=True)
+        keys_p = place(_pad(keys, num_runs, padded), mesh)
+        hp = place(_pad(hparams, num_runs, padded), mesh)
         init.lower(keys_p, hp).compile()
         state = jax.eval_shape(init, keys_p, hp)
         if mesh is not None:  # the state as init returns it: split over the runs axis
@@ -187,8 +258,11 @@ def train(
     trainer: Trainer, keys: jax.Array, hparams: HParams, mode: str = "map"
 ) -> tuple[Any, dict]:
     """The whole sweep in one jitted program (no progress, no checkpoints)."""
-    fn, mesh = program(trainer.train, keys.shape[0], mode)
-    state, metrics = fn(_place(keys, mesh), _place(hparams, mesh))
+    num_runs = keys.shape[0]
+    padded = padded_runs(num_runs)
+    fn, mesh = program(trainer.train, padded, mode)
+    pad = lambda tree: place(_pad(tree, num_runs, padded), mesh)
+    state, metrics = _gather(fn(pad(keys), pad(hparams)), num_runs, mesh)
     return state, {k: np.asarray(v) for k, v in metrics.items()}
 
 
@@ -258,10 +332,12 @@ def run(
     if len(settings) != num_runs:
         raise ValueError(f"{len(settings)} settings for {num_runs} runs")
     hparams.check()
-    init, mesh = program(trainer.init, num_runs, mode)
+    padded = padded_runs(num_runs)
+    init, mesh = program(trainer.init, padded, mode)
     # Donating the state lets XLA update the replay buffers in place between chunks.
-    chunk, _ = program(trainer.chunk, num_runs, mode, donate=True)
-    hparams = _place(hparams, mesh)
+    chunk, _ = program(trainer.chunk, padded, mode, donate=True)
+    keys = place(_pad(keys, num_runs, padded), mesh)
+    hparams = place(_pad(hparams, num_runs, padded), mesh)
     total = trainer.config.num_chunks if num_chunks is None else num_chunks
     if not isinstance(total, int) or total < 1:
         raise ValueError(f"invalid num_chunks={num_chunks!r}: needs an int >= 1")
@@ -270,13 +346,14 @@ def run(
     history: dict[str, list] = {}
     start = 0
     if checkpoint_path is not None and Path(checkpoint_path).exists():
-        template = jax.eval_shape(init, keys, hparams)
+        # Checkpoints hold the real runs only, so a sweep resumes on any number of devices.
+        template = _template(jax.eval_shape(init, keys, hparams), num_runs)
         state, meta = checkpoint.restore(checkpoint_path, template)
         start = int(meta["chunk"])
         history = {k: [np.asarray(c) for c in v] for k, v in meta["metrics"].items()}
-        state = _place(state, mesh)
+        state = place(_pad(state, num_runs, padded), mesh)
     else:
-        state = init(_place(keys, mesh), hparams)
+        state = init(keys, hparams)
     resumed = start
     writer = _tensorboard(Path(csv_path).with_suffix("") if csv_path else None)
     end = total if stop_after is None else min(total, stop_after)
@@ -284,7 +361,7 @@ def run(
     for c in range(start, end):
         state, metrics = chunk(state, hparams)
         for k, v in metrics.items():
-            history.setdefault(k, []).append(np.asarray(v))
+            history.setdefault(k, []).append(np.asarray(v)[:num_runs])
         if progress:
             bar.update(1)
             shown = {
@@ -294,12 +371,13 @@ def run(
         if csv_path is not None:
             _write_csv(Path(csv_path), _stack(history), settings)
         if writer is not None:
-            for k, v in metrics.items():
-                writer.add_scalar(k, float(np.mean(v)), int(np.mean(metrics["samples"])))
+            for k in metrics:
+                step = int(np.mean(history["samples"][-1]))
+                writer.add_scalar(k, float(np.mean(history[k][-1])), step)
         if checkpoint_path is not None and ((c + 1) % checkpoint_every == 0 or c + 1 == end):
             checkpoint.save(
                 checkpoint_path,
-                state,
+                _gather(state, num_runs, mesh),
                 {
                     "chunk": c + 1,
                     "metrics": {k: [v.tolist() for v in vs] for k, vs in history.items()},
@@ -308,7 +386,7 @@ def run(
     bar.close()
     stacked = _stack(history)
     return SweepResult(
-        state=state,
+        state=_gather(state, num_runs, mesh),
         metrics=stacked,
         wall_time_s=time.perf_counter() - t0,
         resumed_from_chunk=resumed,

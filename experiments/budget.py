@@ -37,7 +37,7 @@ from dcjax import checkpoint, sweep  # noqa: E402
 from dcjax.networks import zero_params  # noqa: E402
 from envs_jax import crosswalk as cw  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
-from experiments.common import machine, mean_stderr, write_json  # noqa: E402
+from experiments.common import machine, mean_stderr, use_all_cores, write_json  # noqa: E402
 from experiments.crosswalk import time_to_cross  # noqa: E402
 from experiments.training import run_sweep, save_policies  # noqa: E402
 
@@ -340,4 +340,5 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
+    use_all_cores()
     main()

@@ -12,6 +12,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from dcjax import sweep
+
 
 def write_json(path: Path, payload: dict) -> None:
     """Write ``payload`` atomically: a reader never sees a half-written results file."""
@@ -53,6 +55,19 @@ def mean_stderr(values) -> dict:
     }
 
 
+def use_all_cores() -> int:
+    """The commands' device setting, before any JAX computation: every CPU core a JAX device,
+    so that sweeps spread their runs over the cores (``DCJAX_CPU_DEVICES=N`` for N devices)."""
+    value = os.environ.get("DCJAX_CPU_DEVICES")
+    if value is None:
+        return sweep.use_cpu_cores()
+    try:
+        count = positive_int(value)
+    except argparse.ArgumentTypeError as e:
+        raise SystemExit(f"DCJAX_CPU_DEVICES: {e}") from None
+    return sweep.use_cpu_cores(count)
+
+
 def machine() -> dict:
     return {
         "platform": platform.platform(),
@@ -60,4 +75,5 @@ def machine() -> dict:
         "cpu_count": os.cpu_count(),
         "jax": jax.__version__,
         "backend": jax.default_backend(),
+        "devices": jax.device_count(),
     }

@@ -38,7 +38,7 @@ from dcjax.networks import mlp_qmodel
 from envs_jax import crosswalk as cw
 from envs_jax import render
 from envs_jax.wrappers import KMarkov
-from experiments.common import machine, mean_stderr, positive_int, write_json
+from experiments.common import machine, mean_stderr, positive_int, use_all_cores, write_json
 from experiments.training import run_sweep, save_policies
 
 CONFIGS = {"train": cw.train, "eval": cw.evaluation}
@@ -347,4 +347,5 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
+    use_all_cores()
     main()

@@ -21,7 +21,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from experiments import crosswalk_methods as cm  # noqa: E402
-from experiments.common import write_json  # noqa: E402
+from experiments.common import use_all_cores, write_json  # noqa: E402
 from experiments.crosswalk_pareto import representative  # noqa: E402
 
 METHODS = ("dqn", "maxsum_correction", "maxmin_correction")
@@ -125,4 +125,5 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
+    use_all_cores()
     main()

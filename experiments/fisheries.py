@@ -39,6 +39,7 @@ from experiments.common import (
     mean_stderr,
     positive_float,
     positive_int,
+    use_all_cores,
     write_json,
 )
 from experiments.training import run_sweep, save_policies
@@ -328,4 +329,5 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
+    use_all_cores()
     main()

@@ -28,7 +28,7 @@ from matplotlib.patches import Patch  # noqa: E402
 
 from envs_jax import crosswalk as cw  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
-from experiments.common import write_json  # noqa: E402
+from experiments.common import use_all_cores, write_json  # noqa: E402
 from experiments.crosswalk import HISTORY  # noqa: E402
 from experiments.crosswalk_pareto import representative  # noqa: E402
 
@@ -160,4 +160,5 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
+    use_all_cores()
     main()

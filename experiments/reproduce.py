@@ -24,7 +24,7 @@ import jax
 
 from experiments import budget, crosswalk_curves, crosswalk_pareto, fisheries_f1, policy_slices
 from experiments import crosswalk_methods as cm
-from experiments.common import machine, positive_int, write_json
+from experiments.common import machine, positive_int, use_all_cores, write_json
 
 STAGES = ("f1", "f2", "f3", "f4", "f5")
 PRESETS = ("full", "quick", "tiny")
@@ -406,4 +406,5 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
+    use_all_cores()
     main()

@@ -232,40 +232,56 @@ def test_checkpoint_refuses_a_different_architecture(tmp_path):
         checkpoint.restore(tmp_path / "missing.npz", small.init(jax.random.key(0)))
 
 
-def test_sweep_sharded_over_two_devices_equals_one_device():
+def test_sweep_sharded_over_two_devices_equals_one_device(tmp_path):
+    # Three runs on two CPU devices: padded to four (two per device), the copy dropped. A
+    # checkpoint written there resumes here, on one device, to the same result.
     script = textwrap.dedent(
-        """
+        f"""
         import jax, numpy as np
-        assert len(jax.devices()) == 2
+        from dcjax import dqn, sweep
+        assert sweep.use_cpu_cores(2) == 2
         import sys; sys.path.insert(0, "tests")
         from test_dqn import _small_trainer
-        from dcjax import dqn, sweep
         trainer = _small_trainer(total=4000, chunk=2000)
-        seeds, hp, _ = sweep.grid(dqn.HParams(lr=1e-3), 2)
+        seeds, hp, _ = sweep.grid(dqn.HParams(lr=1e-3), 3)
         keys = sweep.run_keys(seeds)
-        state, _ = sweep.train(trainer, keys, hp)  # sharded: one run per device
-        assert len(state.params.sharding.device_set) == 2
+        assert sweep.padded_runs(3) == 4
+        state, metrics = sweep.train(trainer, keys, hp)
+        assert np.asarray(state.params).shape[0] == 3 and metrics["loss"].shape[0] == 3
         one = jax.devices()[0]
-        for i in range(2):  # each run alone on one device
+        for i in range(3):  # each run alone on one device
             hp_i = jax.tree.map(lambda x: x[i], hp)
             alone, _ = jax.jit(trainer.train, device=one)(keys[i], hp_i)
             np.testing.assert_array_equal(np.asarray(state.params)[i], np.asarray(alone.params))
         vec, _ = sweep.train(trainer, keys, hp, mode="vmap")
-        assert len(vec.params.sharding.device_set) == 2
-        np.testing.assert_allclose(np.asarray(vec.params), np.asarray(state.params), atol=0.05)
+        # vmap: each device vectorises its two runs, as one device vectorising the same two
+        pair = jax.tree.map(lambda x: x[:2], (keys, hp))
+        two, _ = jax.jit(jax.vmap(trainer.train), device=one)(*pair)
+        np.testing.assert_array_equal(np.asarray(vec.params)[:2], np.asarray(two.params))
+        part = sweep.run(trainer, keys, hp, checkpoint_path=r"{tmp_path / "ck.npz"}",
+                         stop_after=1, progress=False)
+        np.save(r"{tmp_path / "params.npy"}", np.asarray(state.params))
         print("ok")
         """
     )
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
     out = subprocess.run(
         [sys.executable, "-c", script],
-        env=env,
         capture_output=True,
         text=True,
         cwd=os.path.dirname(os.path.dirname(__file__)),
         timeout=600,
     )
     assert out.returncode == 0 and "ok" in out.stdout, out.stderr[-3000:]
+    trainer = _small_trainer(total=4000, chunk=2000)
+    seeds, hp, _ = sweep.grid(dqn.HParams(lr=1e-3), 3)
+    resumed = sweep.run(
+        trainer, sweep.run_keys(seeds), hp, checkpoint_path=tmp_path / "ck.npz", progress=False
+    )
+    assert resumed.resumed_from_chunk == 1
+    expect = np.load(tmp_path / "params.npy")
+    np.testing.assert_array_equal(np.asarray(resumed.state.params), expect)
+    with pytest.raises(ValueError, match="count"):
+        sweep.use_cpu_cores(0)
 
 
 def test_a_shorter_budget_in_a_longer_program_is_the_shorter_run():
