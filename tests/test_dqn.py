@@ -282,6 +282,19 @@ def test_sweep_sharded_over_two_devices_equals_one_device(tmp_path):
     np.testing.assert_array_equal(np.asarray(resumed.state.params), expect)
     with pytest.raises(ValueError, match="count"):
         sweep.use_cpu_cores(0)
+    with pytest.warns(UserWarning, match="before the first JAX computation"):
+        assert sweep.use_cpu_cores(3) == 1  # JAX already runs here: nothing changes
+    assert len(jax.devices()) == 1
+
+
+def test_the_commands_device_setting(monkeypatch):
+    from experiments.common import use_all_cores
+
+    monkeypatch.setenv("DCJAX_CPU_DEVICES", "1")
+    assert use_all_cores() == 1
+    monkeypatch.setenv("DCJAX_CPU_DEVICES", "two")
+    with pytest.raises(SystemExit, match="DCJAX_CPU_DEVICES"):
+        use_all_cores()
 
 
 def test_a_shorter_budget_in_a_longer_program_is_the_shorter_run():
