@@ -232,20 +232,25 @@ def _rejection_driver(
     return jnp.where(zero, 0.0, value)
 
 
-def _inversion(p0: jax.Array, ratios: jax.Array, u: jax.Array) -> jax.Array:
+def _inversion(p0: jax.Array, ratio: Callable[[int], jax.Array], u: jax.Array) -> jax.Array:
     """Smallest k with CDF(k) >= u over ``_INVERSION_TERMS`` terms, without a loop.
 
-    ``p0`` = P(K = 0); ``ratios[..., j]`` = P(K = j + 1) / P(K = j) for j < _INVERSION_TERMS - 1
-    (a recurrence: no lgamma, which costs more than the rest of the inversion together).
+    ``p0`` = P(K = 0); ``ratio(j)`` = P(K = j + 1) / P(K = j) for j < _INVERSION_TERMS - 1
+    (a recurrence: no lgamma, which costs more than the rest of the inversion together). The
+    terms are unrolled as running products and sums over the lanes, which XLA fuses into one
+    pass; as (lanes, terms) arrays with cumprod / cumsum they cost 4x more on a CPU (measured:
+    20% of the fisheries step), with the same sums in the same order.
     """
-    pmf = p0[..., None] * jnp.concatenate(
-        [jnp.ones_like(p0)[..., None], jnp.cumprod(ratios, axis=-1)], axis=-1
-    )
-    cdf = jnp.cumsum(pmf, axis=-1)
-    return jnp.sum(cdf < u[..., None], axis=-1).astype(jnp.float32)
+    prod = jnp.ones_like(p0)
+    cdf = p0 * prod
+    count = (cdf < u).astype(jnp.int32)
+    for j in range(_INVERSION_TERMS - 1):
+        prod = prod * ratio(j)
+        cdf = cdf + p0 * prod
+        count = count + (cdf < u).astype(jnp.int32)
+    return count.astype(jnp.float32)
 
 
-_TERMS = np.arange(_INVERSION_TERMS - 1, dtype=np.float32)  # j = 0 .. 46
 
 
 # --------------------------------------------------------------------------------------------
@@ -279,8 +284,7 @@ def _poisson_flat(seed0, seed1, lam):
 
     def invert(c, u):
         lam_c = jnp.minimum(c["lam"], _SMALL_MEAN)
-        ratios = lam_c[..., None] / (jnp.asarray(_TERMS) + 1.0)
-        return _inversion(jnp.exp(-lam_c), ratios, u)
+        return _inversion(jnp.exp(-lam_c), lambda j: lam_c / np.float32(j + 1.0), u)
 
     return _rejection_driver(consts, seed0, seed1, propose, accept, invert)
 
@@ -328,11 +332,10 @@ def _binomial_flat(seed0, seed1, n, p, fraction=_BUFFER_FRACTION):
 
     def invert(c, u):
         n_c, p_c = c["n"], c["p"]
-        j = jnp.asarray(_TERMS)
-        odds = (p_c / (1.0 - p_c))[..., None]
-        ratios = jnp.maximum(n_c[..., None] - j, 0.0) / (j + 1.0) * odds
+        odds = p_c / (1.0 - p_c)
+        ratio = lambda j: jnp.maximum(n_c - np.float32(j), 0.0) / np.float32(j + 1.0) * odds
         p0 = jnp.exp(n_c * jnp.log1p(-p_c))
-        return jnp.minimum(_inversion(p0, ratios, u), n_c)
+        return jnp.minimum(_inversion(p0, ratio, u), n_c)
 
     k = _rejection_driver(consts, seed0, seed1, propose, accept, invert, fraction)
     return jnp.where(flip, n - k, k)
