@@ -251,8 +251,6 @@ def _inversion(p0: jax.Array, ratio: Callable[[int], jax.Array], u: jax.Array) -
     return count.astype(jnp.float32)
 
 
-
-
 # --------------------------------------------------------------------------------------------
 # Poisson
 
