@@ -109,6 +109,11 @@ def _pad(tree, num_runs: int, padded: int):
     return jax.tree.map(lambda x: x[idx], tree)
 
 
+def _spread(tree, num_runs: int, padded: int, mesh: Mesh | None):
+    """A tree of ``num_runs`` runs padded to ``padded`` and split over ``mesh``."""
+    return place(_pad(tree, num_runs, padded), mesh)
+
+
 def _template(tree, num_runs: int):
     """The shapes of the real runs of a padded sweep's ``jax.eval_shape`` output."""
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct((num_runs, *x.shape[1:]), x.dtype), tree)
@@ -220,8 +225,8 @@ def compile_ahead(
     def work():
         init, mesh = program(trainer.init, padded, mode)
         chunk, _ = program(trainer.chunk, padded, mode, donate=True)
-        keys_p = place(_pad(keys, num_runs, padded), mesh)
-        hp = place(_pad(hparams, num_runs, padded), mesh)
+        keys_p = _spread(keys, num_runs, padded, mesh)
+        hp = _spread(hparams, num_runs, padded, mesh)
         init.lower(keys_p, hp).compile()
         state = jax.eval_shape(init, keys_p, hp)
         if mesh is not None:  # the state as init returns it: split over the runs axis
@@ -261,8 +266,8 @@ def train(
     num_runs = keys.shape[0]
     padded = padded_runs(num_runs)
     fn, mesh = program(trainer.train, padded, mode)
-    pad = lambda tree: place(_pad(tree, num_runs, padded), mesh)
-    state, metrics = _gather(fn(pad(keys), pad(hparams)), num_runs, mesh)
+    args = (_spread(x, num_runs, padded, mesh) for x in (keys, hparams))
+    state, metrics = _gather(fn(*args), num_runs, mesh)
     return state, {k: np.asarray(v) for k, v in metrics.items()}
 
 
@@ -336,8 +341,8 @@ def run(
     init, mesh = program(trainer.init, padded, mode)
     # Donating the state lets XLA update the replay buffers in place between chunks.
     chunk, _ = program(trainer.chunk, padded, mode, donate=True)
-    keys = place(_pad(keys, num_runs, padded), mesh)
-    hparams = place(_pad(hparams, num_runs, padded), mesh)
+    keys = _spread(keys, num_runs, padded, mesh)
+    hparams = _spread(hparams, num_runs, padded, mesh)
     total = trainer.config.num_chunks if num_chunks is None else num_chunks
     if not isinstance(total, int) or total < 1:
         raise ValueError(f"invalid num_chunks={num_chunks!r}: needs an int >= 1")
@@ -351,7 +356,7 @@ def run(
         state, meta = checkpoint.restore(checkpoint_path, template)
         start = int(meta["chunk"])
         history = {k: [np.asarray(c) for c in v] for k, v in meta["metrics"].items()}
-        state = place(_pad(state, num_runs, padded), mesh)
+        state = _spread(state, num_runs, padded, mesh)
     else:
         state = init(keys, hparams)
     resumed = start
@@ -371,8 +376,8 @@ def run(
         if csv_path is not None:
             _write_csv(Path(csv_path), _stack(history), settings)
         if writer is not None:
+            step = int(np.mean(history["samples"][-1]))
             for k in metrics:
-                step = int(np.mean(history["samples"][-1]))
                 writer.add_scalar(k, float(np.mean(history[k][-1])), step)
         if checkpoint_path is not None and ((c + 1) % checkpoint_every == 0 or c + 1 == end):
             checkpoint.save(
