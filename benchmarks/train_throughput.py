@@ -5,7 +5,9 @@
 * the crosswalk DQN of the paper (10 pedestrians, k = 4: 88 inputs, 4 x 32 dueling, batch 32,
   train_freq 4, prioritized replay of 400k) with 1 run, and with 5 runs in one program (both
   sweep modes: ``map``, bit-identical per run, and ``vmap``);
-* the single-boat fisheries DQN (1 x 16).
+* the single-boat fisheries DQN (1 x 16);
+* in a second process, the setting for a single run: one device with one XLA thread
+  (``DCJAX_CPU_DEVICES=1 DCJAX_CPU_THREADS=1``; see ``sweep.use_cpu_cores``).
 
 Where the time goes, for one crosswalk run: the environment alone with random actions, and the
 cost of one gradient update (replay sampling and priority updates included) from the
@@ -16,6 +18,11 @@ of ``--repeats`` chunks after compilation.
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -88,6 +95,68 @@ def env_only(num_envs: int, steps: int, repeats: int) -> float:
     return row["median_s"] / steps
 
 
+def _crosswalk_rows(n: int, chunk: int, repeats: int, settings) -> list[dict]:
+    full = crosswalk_trainer(n, chunk, eval_episodes=10)
+    rows = []
+    for runs, mode in settings:
+        row = {
+            "task": "crosswalk DQN (88 inputs, 4 x 32, PER)",
+            "num_envs": n,
+            "xla_cpu_threads": _threads(),
+            **_time_chunks(full, runs, mode, repeats),
+        }
+        rows.append(row)
+        print(
+            f"{row['task']}, {runs} run(s), {mode}, {row['devices']} device(s), "
+            f"{row['xla_cpu_threads']} thread(s): {row['samples_per_s']:,.0f} samples/s",
+            flush=True,
+        )
+    return rows
+
+
+def _fisheries_rows(n: int, repeats: int, run_counts) -> list[dict]:
+    env, params = Fisheries(), single_boat()
+    obs, _ = env.reset(jax.random.key(0), params)
+    qmodel = mlp_qmodel(obs, 4, dqn.FISHERIES_HIDDEN, heads=(1,))
+    fconfig = dqn.fisheries_config(
+        100 * 10_000, num_envs=n, train_start=0, eval_every=10_000, eval_episodes=10
+    )
+    ftrainer = dqn.make_train(fconfig, env, qmodel, params)
+    rows = []
+    for runs in run_counts:
+        row = {
+            "task": "fisheries single-boat DQN (1 x 16, PER)",
+            "num_envs": n,
+            "xla_cpu_threads": _threads(),
+            **_time_chunks(ftrainer, runs, "map", repeats),
+        }
+        rows.append(row)
+        print(
+            f"{row['task']}, {runs} run(s), {row['devices']} device(s), "
+            f"{row['xla_cpu_threads']} thread(s): {row['samples_per_s']:,.0f} samples/s",
+            flush=True,
+        )
+    return rows
+
+
+def _threads() -> int:
+    """XLA's CPU thread pool size as configured (PJRT_NPROC, else one per core)."""
+    return int(os.environ.get("PJRT_NPROC") or os.environ.get("NPROC") or os.cpu_count() or 1)
+
+
+def _one_thread_rows(args) -> list[dict]:
+    """The single-run setting (one device, one thread: sweep.use_cpu_cores) needs its own
+    XLA client, hence its own process."""
+    env = {**os.environ, "DCJAX_CPU_DEVICES": "1", "DCJAX_CPU_THREADS": "1"}
+    env.pop("PJRT_NPROC", None)
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [sys.executable, "-m", "benchmarks.train_throughput", "--out", tmp]
+        cmd += ["--num-envs", str(args.num_envs), "--chunk", str(args.chunk)]
+        cmd += ["--repeats", str(args.repeats), "--one-thread-part"]
+        subprocess.run(cmd, env=env, check=True)
+        return json.loads((Path(tmp) / "rows.json").read_text())
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m benchmarks.train_throughput",
@@ -98,19 +167,20 @@ def main(argv=None) -> None:
     parser.add_argument("--num-envs", type=positive_int, default=16)
     parser.add_argument("--chunk", type=positive_int, default=20_000, help="samples per chunk")
     parser.add_argument("--repeats", type=positive_int, default=3)
+    parser.add_argument(
+        "--skip-one-thread", action="store_true", help="omit the one-device, one-thread rows"
+    )
+    parser.add_argument("--one-thread-part", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     n, chunk = args.num_envs, args.chunk
-    rows = []
 
-    full = crosswalk_trainer(n, chunk, eval_episodes=10)
-    for runs, mode in ((1, "map"), (5, "map"), (5, "vmap")):
-        row = {
-            "task": "crosswalk DQN (88 inputs, 4 x 32, PER)",
-            "num_envs": n,
-            **_time_chunks(full, runs, mode, args.repeats),
-        }
-        rows.append(row)
-        print(f"{row['task']}, {runs} run(s), {mode}: {row['samples_per_s']:,.0f} samples/s")
+    if args.one_thread_part:  # the child of _one_thread_rows
+        rows = _crosswalk_rows(n, chunk, args.repeats, ((1, "map"), (5, "vmap")))
+        rows += _fisheries_rows(n, args.repeats, (1,))
+        write_json(args.out / "rows.json", rows)
+        return
+
+    rows = _crosswalk_rows(n, chunk, args.repeats, ((1, "map"), (5, "map"), (5, "vmap")))
 
     # Where the time goes (one run). Updates are masked, never skipped (a conditional would
     # copy the replay buffer), so learning cannot simply be switched off: instead the same
@@ -133,21 +203,9 @@ def main(argv=None) -> None:
     }
     print({k: round(v, 1) if isinstance(v, float) else v for k, v in breakdown.items()})
 
-    env, params = Fisheries(), single_boat()
-    obs, _ = env.reset(jax.random.key(0), params)
-    qmodel = mlp_qmodel(obs, 4, dqn.FISHERIES_HIDDEN, heads=(1,))
-    fconfig = dqn.fisheries_config(
-        100 * 10_000, num_envs=n, train_start=0, eval_every=10_000, eval_episodes=10
-    )
-    ftrainer = dqn.make_train(fconfig, env, qmodel, params)
-    for runs in (1, 5):
-        row = {
-            "task": "fisheries single-boat DQN (1 x 16, PER)",
-            "num_envs": n,
-            **_time_chunks(ftrainer, runs, "map", args.repeats),
-        }
-        rows.append(row)
-        print(f"{row['task']}, {runs} run(s): {row['samples_per_s']:,.0f} samples/s")
+    rows += _fisheries_rows(n, args.repeats, (1, 5))
+    if not args.skip_one_thread:
+        rows += _one_thread_rows(args)
 
     out = args.out / "train_throughput.json"
     write_json(

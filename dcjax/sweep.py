@@ -139,10 +139,18 @@ def _gather(tree, num_runs: int, mesh: Mesh | None):
     return jax.tree.map(host, tree)
 
 
-def use_cpu_cores(count: int | None = None) -> int:
+def use_cpu_cores(count: int | None = None, threads: int | None = None) -> int:
     """Make ``count`` CPU cores (default: all) separate JAX devices, so that sweeps spread
     their runs over them (measured on 2 cores: 4 crosswalk runs vmapped, 31k samples/s on one
     device, 59k on two). Call it before JAX's first computation; returns the device count.
+
+    ``threads``: the size of XLA's CPU thread pool, which all devices share (default: one
+    thread per core). A training run is thousands of tiny operations in a row, and with two
+    threads XLA hands them back and forth between the cores: one device with one thread ran
+    one crosswalk DQN run 1.6x faster on the 2-core machine (32k samples/s against 20k), while
+    two devices need two threads (with one, they take turns). XLA splits large reductions by
+    thread count, so results differ in the last bits between thread settings (as they do
+    between ``vmap`` widths); a given setting always gives the same results.
 
     Only for the CPU backend: with accelerators, or when JAX is already running with another
     count, it changes nothing (a warning says so).
@@ -150,17 +158,37 @@ def use_cpu_cores(count: int | None = None) -> int:
     count = (os.cpu_count() or 1) if count is None else count
     if not isinstance(count, int) or count < 1:
         raise ValueError(f"invalid count={count!r}: needs an int >= 1")
+    if threads is not None and (not isinstance(threads, int) or threads < 1):
+        raise ValueError(f"invalid threads={threads!r}: needs an int >= 1")
+    started = _backend_started()
+    if threads is not None and not started:
+        os.environ[_THREADS_ENV] = str(threads)  # read once, when XLA's CPU client starts
     try:
         jax.config.update("jax_num_cpu_devices", count)
     except RuntimeError:  # JAX's backends already exist
         pass
-    if jax.default_backend() == "cpu" and jax.device_count() != count:
+    if jax.default_backend() == "cpu" and (
+        jax.device_count() != count or (threads is not None and started)
+    ):
+        what = f"{count}" if threads is None else f"{count}, threads={threads}"
         warnings.warn(
-            f"JAX already runs with {jax.device_count()} CPU device(s); use_cpu_cores({count}) "
+            f"JAX already runs with {jax.device_count()} CPU device(s); use_cpu_cores({what}) "
             "must come before the first JAX computation",
             stacklevel=2,
         )
     return jax.device_count()
+
+
+# XLA's CPU client sizes its thread pool from this variable (then NPROC, then the core count).
+_THREADS_ENV = "PJRT_NPROC"
+
+
+def _backend_started() -> bool:
+    try:  # no public query; JAX's own check for settings like jax_num_cpu_devices
+        from jax._src.xla_bridge import backends_are_initialized
+    except ImportError:
+        return True  # unknown: assume started, so a late setting warns instead of misleading
+    return backends_are_initialized()
 
 
 def place(tree, mesh: Mesh | None):

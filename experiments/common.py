@@ -57,15 +57,18 @@ def mean_stderr(values) -> dict:
 
 def use_all_cores() -> int:
     """The commands' device setting, before any JAX computation: every CPU core a JAX device,
-    so that sweeps spread their runs over the cores (``DCJAX_CPU_DEVICES=N`` for N devices)."""
-    value = os.environ.get("DCJAX_CPU_DEVICES")
-    if value is None:
-        return sweep.use_cpu_cores()
-    try:
-        count = positive_int(value)
-    except argparse.ArgumentTypeError as e:
-        raise SystemExit(f"DCJAX_CPU_DEVICES: {e}") from None
-    return sweep.use_cpu_cores(count)
+    so that sweeps spread their runs over the cores (``DCJAX_CPU_DEVICES=N`` for N devices;
+    ``DCJAX_CPU_THREADS=T`` sizes XLA's thread pool: ``DCJAX_CPU_DEVICES=1 DCJAX_CPU_THREADS=1``
+    is the fastest setting for a single training run, see ``sweep.use_cpu_cores``)."""
+    settings = {}
+    for name, arg in (("DCJAX_CPU_DEVICES", "count"), ("DCJAX_CPU_THREADS", "threads")):
+        value = os.environ.get(name)
+        if value is not None:
+            try:
+                settings[arg] = positive_int(value)
+            except argparse.ArgumentTypeError as e:
+                raise SystemExit(f"{name}: {e}") from None
+    return sweep.use_cpu_cores(**settings)
 
 
 def machine() -> dict:

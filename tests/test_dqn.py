@@ -295,6 +295,39 @@ def test_the_commands_device_setting(monkeypatch):
     monkeypatch.setenv("DCJAX_CPU_DEVICES", "two")
     with pytest.raises(SystemExit, match="DCJAX_CPU_DEVICES"):
         use_all_cores()
+    monkeypatch.setenv("DCJAX_CPU_DEVICES", "1")
+    monkeypatch.setenv("DCJAX_CPU_THREADS", "0")
+    with pytest.raises(SystemExit, match="DCJAX_CPU_THREADS"):
+        use_all_cores()
+    monkeypatch.setenv("DCJAX_CPU_THREADS", "1")
+    with pytest.warns(UserWarning, match="threads=1"):  # too late here: JAX runs already
+        assert use_all_cores() == 1
+    with pytest.raises(ValueError, match="threads"):
+        sweep.use_cpu_cores(1, threads=0)
+
+
+def test_the_thread_setting_reaches_xla_before_it_starts():
+    script = textwrap.dedent(
+        """
+        import os, warnings
+        warnings.simplefilter("error")
+        os.environ.pop("PJRT_NPROC", None)
+        from dcjax import sweep
+        assert sweep.use_cpu_cores(1, threads=1) == 1
+        assert os.environ["PJRT_NPROC"] == "1"
+        import jax.numpy as jnp
+        assert float(jnp.arange(4.0).sum()) == 6.0
+        print("ok")
+        """
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", script],
+        capture_output=True,
+        text=True,
+        cwd=os.path.dirname(os.path.dirname(__file__)),
+        timeout=120,
+    )
+    assert out.returncode == 0 and "ok" in out.stdout, out.stderr[-3000:]
 
 
 def test_a_shorter_budget_in_a_longer_program_is_the_shorter_run():
