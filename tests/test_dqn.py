@@ -232,6 +232,19 @@ def test_checkpoint_refuses_a_different_architecture(tmp_path):
         checkpoint.restore(tmp_path / "missing.npz", small.init(jax.random.key(0)))
 
 
+def _run_ok(script: str, timeout: int) -> None:
+    """Run ``script`` in a fresh interpreter (its own JAX devices) from the project root;
+    it must print ok."""
+    out = subprocess.run(
+        [sys.executable, "-c", script],
+        capture_output=True,
+        text=True,
+        cwd=os.path.dirname(os.path.dirname(__file__)),
+        timeout=timeout,
+    )
+    assert out.returncode == 0 and "ok" in out.stdout, out.stderr[-3000:]
+
+
 def test_sweep_sharded_over_two_devices_equals_one_device(tmp_path):
     # Three runs on two CPU devices: padded to four (two per device), the copy dropped. A
     # checkpoint written there resumes here, on one device, to the same result.
@@ -264,14 +277,7 @@ def test_sweep_sharded_over_two_devices_equals_one_device(tmp_path):
         print("ok")
         """
     )
-    out = subprocess.run(
-        [sys.executable, "-c", script],
-        capture_output=True,
-        text=True,
-        cwd=os.path.dirname(os.path.dirname(__file__)),
-        timeout=600,
-    )
-    assert out.returncode == 0 and "ok" in out.stdout, out.stderr[-3000:]
+    _run_ok(script, timeout=600)
     trainer = _small_trainer(total=4000, chunk=2000)
     seeds, hp, _ = sweep.grid(dqn.HParams(lr=1e-3), 3)
     resumed = sweep.run(
@@ -320,14 +326,7 @@ def test_the_thread_setting_reaches_xla_before_it_starts():
         print("ok")
         """
     )
-    out = subprocess.run(
-        [sys.executable, "-c", script],
-        capture_output=True,
-        text=True,
-        cwd=os.path.dirname(os.path.dirname(__file__)),
-        timeout=120,
-    )
-    assert out.returncode == 0 and "ok" in out.stdout, out.stderr[-3000:]
+    _run_ok(script, timeout=120)
 
 
 def test_a_shorter_budget_in_a_longer_program_is_the_shorter_run():
