@@ -95,23 +95,28 @@ def env_only(num_envs: int, steps: int, repeats: int) -> float:
     return row["median_s"] / steps
 
 
-def _crosswalk_rows(n: int, chunk: int, repeats: int, settings) -> list[dict]:
-    full = crosswalk_trainer(n, chunk, eval_episodes=10)
+def _rows(task: str, trainer, n: int, repeats: int, settings) -> list[dict]:
+    """One row per (runs, mode) in ``settings``, printed as it is measured."""
     rows = []
     for runs, mode in settings:
         row = {
-            "task": "crosswalk DQN (88 inputs, 4 x 32, PER)",
+            "task": task,
             "num_envs": n,
-            "xla_cpu_threads": _threads(),
-            **_time_chunks(full, runs, mode, repeats),
+            "xla_cpu_threads": sweep.cpu_threads(),
+            **_time_chunks(trainer, runs, mode, repeats),
         }
         rows.append(row)
         print(
-            f"{row['task']}, {runs} run(s), {mode}, {row['devices']} device(s), "
+            f"{task}, {runs} run(s), {mode}, {row['devices']} device(s), "
             f"{row['xla_cpu_threads']} thread(s): {row['samples_per_s']:,.0f} samples/s",
             flush=True,
         )
     return rows
+
+
+def _crosswalk_rows(n: int, chunk: int, repeats: int, settings) -> list[dict]:
+    trainer = crosswalk_trainer(n, chunk, eval_episodes=10)
+    return _rows("crosswalk DQN (88 inputs, 4 x 32, PER)", trainer, n, repeats, settings)
 
 
 def _fisheries_rows(n: int, repeats: int, run_counts) -> list[dict]:
@@ -121,34 +126,15 @@ def _fisheries_rows(n: int, repeats: int, run_counts) -> list[dict]:
     fconfig = dqn.fisheries_config(
         100 * 10_000, num_envs=n, train_start=0, eval_every=10_000, eval_episodes=10
     )
-    ftrainer = dqn.make_train(fconfig, env, qmodel, params)
-    rows = []
-    for runs in run_counts:
-        row = {
-            "task": "fisheries single-boat DQN (1 x 16, PER)",
-            "num_envs": n,
-            "xla_cpu_threads": _threads(),
-            **_time_chunks(ftrainer, runs, "map", repeats),
-        }
-        rows.append(row)
-        print(
-            f"{row['task']}, {runs} run(s), {row['devices']} device(s), "
-            f"{row['xla_cpu_threads']} thread(s): {row['samples_per_s']:,.0f} samples/s",
-            flush=True,
-        )
-    return rows
-
-
-def _threads() -> int:
-    """XLA's CPU thread pool size as configured (PJRT_NPROC, else one per core)."""
-    return int(os.environ.get("PJRT_NPROC") or os.environ.get("NPROC") or os.cpu_count() or 1)
+    trainer = dqn.make_train(fconfig, env, qmodel, params)
+    settings = [(runs, "map") for runs in run_counts]
+    return _rows("fisheries single-boat DQN (1 x 16, PER)", trainer, n, repeats, settings)
 
 
 def _one_thread_rows(args) -> list[dict]:
     """The single-run setting (one device, one thread: sweep.use_cpu_cores) needs its own
     XLA client, hence its own process."""
     env = {**os.environ, "DCJAX_CPU_DEVICES": "1", "DCJAX_CPU_THREADS": "1"}
-    env.pop("PJRT_NPROC", None)
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, "-m", "benchmarks.train_throughput", "--out", tmp]
         cmd += ["--num-envs", str(args.num_envs), "--chunk", str(args.chunk)]

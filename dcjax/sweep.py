@@ -183,6 +183,15 @@ def use_cpu_cores(count: int | None = None, threads: int | None = None) -> int:
 _THREADS_ENV = "PJRT_NPROC"
 
 
+def cpu_threads() -> int:
+    """The size of XLA's CPU thread pool as configured when its client starts."""
+    for name in (_THREADS_ENV, "NPROC"):
+        value = os.environ.get(name, "")
+        if value.isdigit():
+            return int(value)
+    return os.cpu_count() or 1
+
+
 def _backend_started() -> bool:
     try:  # no public query; JAX's own check for settings like jax_num_cpu_devices
         from jax._src.xla_bridge import backends_are_initialized

@@ -310,6 +310,11 @@ def test_the_commands_device_setting(monkeypatch):
         assert use_all_cores() == 1
     with pytest.raises(ValueError, match="threads"):
         sweep.use_cpu_cores(1, threads=0)
+    monkeypatch.setenv("PJRT_NPROC", "3")  # what XLA reads, as the benchmark reports it
+    assert sweep.cpu_threads() == 3
+    monkeypatch.delenv("PJRT_NPROC")
+    monkeypatch.delenv("NPROC", raising=False)
+    assert sweep.cpu_threads() == os.cpu_count()
 
 
 def test_the_thread_setting_reaches_xla_before_it_starts():
