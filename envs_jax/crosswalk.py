@@ -29,6 +29,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from envs_jax import sampling
@@ -366,9 +367,23 @@ def pedestrian_motion(y, v, present, u, params: CrosswalkParams):
 def normalise(ego_x, ego_v, ped_y, ped_v, params: CrosswalkParams) -> jax.Array:
     """``[x / 37, v / 8, y_1 / 5, v_1 / 2, ...]``: shape (2 + 2n,)."""
     sx, sv, sy, svp = params.obs_scale
-    peds = jnp.stack([ped_y / sy, ped_v / svp], axis=-1).reshape(*ped_y.shape[:-1], -1)
+    n = ped_y.shape[-1]
     ego = jnp.stack([ego_x / sx, ego_v / sv], axis=-1)
-    return jnp.concatenate([ego, peds], axis=-1).astype(jnp.float32)
+    grouped = jnp.concatenate([ego, ped_y / sy, ped_v / svp], axis=-1).astype(jnp.float32)
+    # The interleaving as a product with a 0/1 permutation matrix (exact: one nonzero per
+    # column; the values are finite). XLA fuses a gather-like interleave into its consumers,
+    # which then recompute the sensor noise and the occlusion test for every element they
+    # read: four times over for the k-Markov history at a reset. A dot's output is
+    # materialised once (measured: 5% of a whole crosswalk DQN run, benchmarks/).
+    return jnp.matmul(grouped, _interleave(n), precision=jax.lax.Precision.HIGHEST)
+
+
+def _interleave(n: int) -> np.ndarray:
+    """(2 + 2n, 2 + 2n): ``[x, v, y_1..y_n, v_1..v_n] @ P = [x, v, y_1, v_1, ...]``."""
+    order = [0, 1] + [j for i in range(n) for j in (2 + i, 2 + n + i)]
+    p = np.zeros((2 + 2 * n, 2 + 2 * n), np.float32)
+    p[order, np.arange(2 + 2 * n)] = 1.0
+    return p
 
 
 def decompose(history: jax.Array) -> jax.Array:

@@ -387,7 +387,7 @@ def _make_batched(name: str, flat_fn):
 def _normal(seed0, seed1):
     """A standard normal from the attempt-0 uniforms (Box-Muller)."""
     u, v = _uniform(seed0, seed1, 0), _uniform(seed0, seed1, 1)
-    return jnp.sqrt(-2.0 * jnp.log(u)) * jnp.cos(2.0 * math.pi * v)
+    return jnp.sqrt(-2.0 * jnp.log(u)) * cos_sin_turns(v)[0]
 
 
 def _with_small_exact(approx, small, exact_small):
@@ -506,5 +506,39 @@ def uniform(key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
 def box_muller(u1: jax.Array, u2: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Two independent standard normals from two independent uniforms on (0, 1)."""
     radius = jnp.sqrt(-2.0 * jnp.log(u1))
-    angle = jnp.float32(2.0 * math.pi) * u2
-    return radius * jnp.cos(angle), radius * jnp.sin(angle)
+    cos, sin = cos_sin_turns(u2)
+    return radius * cos, radius * sin
+
+
+# Taylor coefficients of sin and cos at 0, in powers of x^2 (x within a quarter turn's half).
+_SIN_COEFFS = tuple((-1) ** k / math.factorial(2 * k + 1) for k in range(6))
+_COS_COEFFS = tuple((-1) ** k / math.factorial(2 * k) for k in range(6))
+
+
+def cos_sin_turns(t: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(cos 2 pi t, sin 2 pi t)`` in float32 from elementwise arithmetic only.
+
+    XLA's CPU backend calls the C library's scalar ``sinf`` / ``cosf`` element by element,
+    which keeps the whole fused loop around them scalar: measured 3x the cost of the crosswalk
+    observation on the 2-core machine. Here the angle, in turns, is split into the nearest
+    quarter turn ``q`` and a remainder ``x`` with ``|x| <= pi / 4``, where Taylor series to
+    x^11 / x^10 are accurate to float32 rounding (error < 1e-9 before rounding); the quarter
+    turn then permutes and negates them. Absolute error below 1e-6 for |t| <= 1 (tested).
+    """
+    t = jnp.asarray(t, jnp.float32)
+    quarters = jnp.round(4.0 * t)
+    x = (4.0 * t - quarters) * jnp.float32(math.pi / 2)
+    x2 = x * x
+    sin_x = x * _horner(_SIN_COEFFS, x2)
+    cos_x = _horner(_COS_COEFFS, x2)
+    q = quarters.astype(jnp.int32) & 3  # the quarter turn modulo a whole turn
+    cos = jnp.where(q == 0, cos_x, jnp.where(q == 1, -sin_x, jnp.where(q == 2, -cos_x, sin_x)))
+    sin = jnp.where(q == 0, sin_x, jnp.where(q == 1, cos_x, jnp.where(q == 2, -sin_x, -cos_x)))
+    return cos, sin
+
+
+def _horner(coeffs: tuple[float, ...], z: jax.Array) -> jax.Array:
+    out = jnp.float32(coeffs[-1])
+    for c in reversed(coeffs[:-1]):
+        out = out * z + jnp.float32(c)
+    return out

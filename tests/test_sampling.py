@@ -123,3 +123,23 @@ def test_log_pmfs_against_scipy():
         rtol=1e-5,
         atol=5e-3,
     )
+
+
+def test_cos_sin_turns_match_numpy_in_float32():
+    t = np.linspace(-1.0, 1.0, 400_001, dtype=np.float32)
+    cos, sin = jax.jit(sampling.cos_sin_turns)(t)
+    angle = 2.0 * np.pi * t.astype(np.float64)
+    assert np.abs(np.asarray(cos) - np.cos(angle)).max() < 1e-6
+    assert np.abs(np.asarray(sin) - np.sin(angle)).max() < 1e-6
+    # The quarter turns land exactly.
+    c, s = sampling.cos_sin_turns(jnp.asarray([0.0, 0.25, 0.5, 0.75], jnp.float32))
+    np.testing.assert_array_equal(np.asarray(c), [1.0, 0.0, -1.0, 0.0])
+    np.testing.assert_array_equal(np.abs(np.asarray(s)), [0.0, 1.0, 0.0, 1.0])
+
+
+def test_box_muller_gives_standard_normal_pairs():
+    u = sampling.uniform(jax.random.key(3), (2, 200_000))
+    z1, z2 = (np.asarray(z, np.float64) for z in sampling.box_muller(u[0], u[1]))
+    for z in (z1, z2):
+        assert stats.kstest(z, "norm").pvalue > 1e-3
+    assert abs(np.corrcoef(z1, z2)[0, 1]) < 0.01  # 5 standard errors
