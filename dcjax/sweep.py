@@ -139,7 +139,9 @@ def _gather(tree, num_runs: int, mesh: Mesh | None):
     return jax.tree.map(host, tree)
 
 
-def use_cpu_cores(count: int | None = None, threads: int | None = None) -> int:
+def use_cpu_cores(
+    count: int | None = None, threads: int | None = None, tree_reductions: bool = False
+) -> int:
     """Make ``count`` CPU cores (default: all) separate JAX devices, so that sweeps spread
     their runs over them (measured on 2 cores: 4 crosswalk runs vmapped, 31k samples/s on one
     device, 59k on two). Call it before JAX's first computation; returns the device count.
@@ -152,6 +154,12 @@ def use_cpu_cores(count: int | None = None, threads: int | None = None) -> int:
     thread count, so results differ in the last bits between thread settings (as they do
     between ``vmap`` widths); a given setting always gives the same results.
 
+    ``tree_reductions``: keep XLA's rewrite of every reduction over more than 32 elements into
+    a tree of partial sums (reduce-window, then reduce). The rewrite buys accuracy on long sums,
+    which this code does not have (at most a few thousand float32 terms), and XLA runs
+    reduce-windows slowly on a CPU: without it a whole crosswalk DQN run is 8-13% faster on the
+    2-core machine (benchmarks/). Also a rounding difference, so also a setting to keep fixed.
+
     Only for the CPU backend: with accelerators, or when JAX is already running with another
     count, it changes nothing (a warning says so).
     """
@@ -163,6 +171,10 @@ def use_cpu_cores(count: int | None = None, threads: int | None = None) -> int:
     started = _backend_started()
     if threads is not None and not started:
         os.environ[_THREADS_ENV] = str(threads)  # read once, when XLA's CPU client starts
+    if not tree_reductions and not started:
+        os.environ["XLA_FLAGS"] = _with_disabled_pass(
+            os.environ.get("XLA_FLAGS", ""), _TREE_REDUCTION_PASS
+        )
     try:
         jax.config.update("jax_num_cpu_devices", count)
     except RuntimeError:  # JAX's backends already exist
@@ -181,6 +193,19 @@ def use_cpu_cores(count: int | None = None, threads: int | None = None) -> int:
 
 # XLA's CPU client sizes its thread pool from this variable (then NPROC, then the core count).
 _THREADS_ENV = "PJRT_NPROC"
+_TREE_REDUCTION_PASS = "tree_reduction_rewriter"
+
+
+def _with_disabled_pass(flags: str, name: str) -> str:
+    """``XLA_FLAGS`` with the HLO pass ``name`` added to ``--xla_disable_hlo_passes``."""
+    parts = flags.split()
+    for i, part in enumerate(parts):
+        if part.startswith("--xla_disable_hlo_passes="):
+            passes = part.split("=", 1)[1].split(",")
+            if name not in passes:
+                parts[i] = f"{part},{name}" if passes != [""] else f"{part}{name}"
+            return " ".join(parts)
+    return " ".join([*parts, f"--xla_disable_hlo_passes={name}"])
 
 
 def cpu_threads() -> int:

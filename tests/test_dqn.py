@@ -326,12 +326,27 @@ def test_the_thread_setting_reaches_xla_before_it_starts():
         from dcjax import sweep
         assert sweep.use_cpu_cores(1, threads=1) == 1
         assert os.environ["PJRT_NPROC"] == "1"
-        import jax.numpy as jnp
+        import jax, jax.numpy as jnp
         assert float(jnp.arange(4.0).sum()) == 6.0
+        # Long reductions stay one reduce (XLA would split them into a reduce-window tree).
+        hlo = jax.jit(jnp.sum).lower(jnp.ones(1000)).compile().as_text()
+        assert "reduce-window" not in hlo
         print("ok")
         """
     )
     _run_ok(script, timeout=120)
+    kept = script.replace("threads=1)", "threads=1, tree_reductions=True)")
+    _run_ok(kept.replace('"reduce-window" not in hlo', '"reduce-window" in hlo'), timeout=120)
+
+
+def test_disabling_an_xla_pass_keeps_the_users_flags():
+    add = sweep._with_disabled_pass
+    assert add("", "p") == "--xla_disable_hlo_passes=p"
+    assert add("--xla_force_host_platform_device_count=2", "p") == (
+        "--xla_force_host_platform_device_count=2 --xla_disable_hlo_passes=p"
+    )
+    assert add("--xla_disable_hlo_passes=q --x=1", "p") == "--xla_disable_hlo_passes=q,p --x=1"
+    assert add("--xla_disable_hlo_passes=p", "p") == "--xla_disable_hlo_passes=p"
 
 
 def test_a_shorter_budget_in_a_longer_program_is_the_shorter_run():
