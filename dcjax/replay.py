@@ -152,18 +152,22 @@ def _descend(values: jax.Array, u: jax.Array, cum: jax.Array | None = None):
     return child, jnp.maximum(u - before, 0.0)
 
 
+def _descend_top(values: jax.Array, u: jax.Array):
+    """``_descend`` for one row of child sums shared by all draws: ``values`` (k,), ``u``
+    (batch,). Its prefix sums and last non-empty child are computed once, not per draw."""
+    cum = jnp.cumsum(values)
+    child = jnp.sum(cum[None, :] <= u[:, None], axis=-1)
+    child = jnp.minimum(child, jnp.max(jnp.where(values > 0, jnp.arange(values.shape[0]), 0)))
+    return child, jnp.maximum(u - (cum[child] - values[child]), 0.0)
+
+
 def sample_prioritized(
     buffer: Buffer, key: jax.Array, batch_size: int, beta: float | jax.Array
 ) -> tuple[jax.Array, Any, jax.Array]:
     """Proportional, stratified sampling. Returns indices, transitions, importance weights."""
     total = jnp.sum(buffer.group_sums)
     u = (jnp.arange(batch_size) + jax.random.uniform(key, (batch_size,))) * (total / batch_size)
-    shape = (batch_size, buffer.group_sums.shape[0])
-    group, u = _descend(
-        jnp.broadcast_to(buffer.group_sums, shape),
-        u,
-        jnp.broadcast_to(jnp.cumsum(buffer.group_sums), shape),
-    )
+    group, u = _descend_top(buffer.group_sums, u)
     slot, u = _descend(buffer.row_sums[group], u)
     row = group * FAN_OUT + slot
     leaf, _ = _descend(buffer.leaves[row], u)
