@@ -306,12 +306,13 @@ def make_train(
 
     # -- one gradient update -----------------------------------------------------------------
     def loss_fn(params, target_params, batch, weights, hyper):
-        b = batch["obs"].shape[0]
-        if config.double:  # one pass of the online network over s and s'
-            both = q_batch(params, jnp.concatenate([batch["obs"], batch["next_obs"]]), hyper)
-            q, q_next_online = both[:b], jax.lax.stop_gradient(both[b:])
-        else:
-            q, q_next_online = q_batch(params, batch["obs"], hyper), None
+        q = q_batch(params, batch["obs"], hyper)
+        # The online network on s' in a pass of its own, outside the gradient: one pass over
+        # s and s' together would carry zero cotangents for s' through the whole backward pass
+        # (measured: 4% slower for one run, 10% for five vmapped).
+        q_next_online = None
+        if config.double:
+            q_next_online = q_batch(jax.lax.stop_gradient(params), batch["next_obs"], hyper)
         q_sa = qmodel.mix(select(q, batch["action"]))
         q_next_target = q_batch(target_params, batch["next_obs"], hyper)
         target = td_target(

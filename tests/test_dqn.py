@@ -323,6 +323,7 @@ def test_the_thread_setting_reaches_xla_before_it_starts():
         import os, warnings
         warnings.simplefilter("error")
         os.environ.pop("PJRT_NPROC", None)
+        os.environ.pop("XLA_FLAGS", None)  # as set for this test process (conftest.py)
         from dcjax import sweep
         assert sweep.use_cpu_cores(1, threads=1) == 1
         assert os.environ["PJRT_NPROC"] == "1"
