@@ -143,3 +143,11 @@ def test_box_muller_gives_standard_normal_pairs():
     for z in (z1, z2):
         assert stats.kstest(z, "norm").pvalue > 1e-3
     assert abs(np.corrcoef(z1, z2)[0, 1]) < 0.01  # 5 standard errors
+
+
+@pytest.mark.parametrize("shape", [(), (7,), (3, 62), (300,), (2, 129)])
+def test_materialise_is_the_identity_bit_for_bit(shape):
+    x = jax.random.normal(jax.random.key(0), shape) * 1e3
+    out = jax.jit(sampling.materialise)(x)
+    assert out.shape == x.shape and out.dtype == jnp.float32
+    np.testing.assert_array_equal(np.asarray(out), np.asarray(x))
