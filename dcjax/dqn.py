@@ -366,6 +366,25 @@ def make_train(
         )
         return state, (jnp.where(active, loss, 0.0), jnp.where(active, jnp.mean(td_abs), 0.0))
 
+    def learn(state: TrainState, hp: HParams, key, active):
+        """``config.updates_per_step`` updates, in a loop rather than unrolled: unrolled, XLA
+        fused each update's parameter arithmetic into the next update's consumers, which
+        recomputed it (measured: 1.27x the time of a whole crosswalk run). The stored
+        transitions are only read here, so they stay out of the loop's carry."""
+        rows = state.buffer.rows
+
+        def body(i, carry):
+            state, loss_sum, td_sum = carry
+            state = state.replace(buffer=state.buffer.replace(rows=rows))
+            state, (loss, td) = update(state, hp, jax.random.fold_in(key, i), active)
+            return _without_rows(state), loss_sum + loss, td_sum + td
+
+        zero = jnp.float32(0.0)
+        state, loss_sum, td_sum = jax.lax.fori_loop(
+            0, config.updates_per_step, body, (_without_rows(state), zero, zero)
+        )
+        return state.replace(buffer=state.buffer.replace(rows=rows)), loss_sum, td_sum
+
     # -- one vector step: act, store, learn --------------------------------------------------
     def vector_step(carry, step_index):
         state, hp, sums = carry
@@ -394,10 +413,7 @@ def make_train(
 
         due = (samples >= config.train_start) & ((step_index + 1) % config.update_period == 0)
 
-        loss_sum = td_sum = jnp.float32(0.0)
-        for i in range(config.updates_per_step):
-            state, (loss, td) = update(state, hp, jax.random.fold_in(k_learn, i), due)
-            loss_sum, td_sum = loss_sum + loss, td_sum + td
+        state, loss_sum, td_sum = learn(state, hp, k_learn, due)
         copy = (samples // config.target_update) > (state.samples - n) // config.target_update
         target = jax.tree.map(
             lambda new, old: jnp.where(copy, new, old), state.params, state.target_params
@@ -472,6 +488,12 @@ def make_train(
     return Trainer(
         config=config, init=init, chunk=chunk, train=train, greedy=greedy, unravel=unravel
     )
+
+
+def _without_rows(state: TrainState) -> TrainState:
+    """The state with an empty placeholder for the replay buffer's stored transitions."""
+    rows = state.buffer.rows
+    return state.replace(buffer=state.buffer.replace(rows=jnp.zeros((0,) + rows.shape[1:])))
 
 
 def _reward_example(env: Environment, params) -> jax.Array:

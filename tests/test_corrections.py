@@ -139,9 +139,12 @@ def test_a_correction_on_a_perfect_q_lo_stays_near_zero_and_keeps_the_optimal_po
     model = corrections.corrected(lambda obs: obs @ q_star, table_qmodel(), weight=1.0)
     # A wide Huber zone: with the default (1) the loss's fixed point is a pseudo-median of the
     # TD targets, which sits ~0.1 below Q* on this MDP whose next-state values spread by +-1.
-    cfg = small_config(total_samples=12_000, eval_every=6000, huber_delta=10.0)
+    # Uniform replay: prioritized replay's fixed importance exponent (0.4) biases the fixed
+    # point itself (measured: a mean correction of ~0.08 over 12 seeds, against 0.02 uniform).
+    # Seeds 0-9 at lr 1e-2 gave a largest |delta| of 0.071.
+    cfg = small_config(total_samples=12_000, eval_every=6000, huber_delta=10.0, prioritized=False)
     trainer = dqn.make_train(cfg, TabularMDP(), model, ChainParams())
-    hp = dqn.HParams(lr=3e-2, exploration_fraction=0.0, eps_end=1.0, q={"w": 1.0})
+    hp = dqn.HParams(lr=1e-2, exploration_fraction=0.0, eps_end=1.0, q={"w": 1.0})
     state, _ = jax.jit(trainer.train)(jax.random.key(0), hp)
     delta = np.asarray(state.params).reshape(N_STATES, N_ACTIONS)
     assert np.abs(delta).max() < 0.1  # TD noise only: the prior is already right

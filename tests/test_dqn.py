@@ -112,12 +112,15 @@ def test_dqn_converges_to_the_optimal_q_of_a_small_mdp(prioritized):
         double=True,
     )
     trainer = dqn.make_train(cfg, env, table_qmodel(), params)
-    # Uniformly random behaviour (epsilon 1 throughout): Q-learning is off-policy.
-    hp = dqn.HParams(lr=3e-2, exploration_fraction=0.0, eps_end=1.0)
+    # Uniformly random behaviour (epsilon 1 throughout): Q-learning is off-policy. At lr 3e-2
+    # Adam's constant step left a jitter that failed this bound for some seeds; at 1e-2, seeds
+    # 0-9 gave a largest error of 0.075 (uniform replay) and 0.13 (prioritized, whose fixed
+    # importance exponent 0.4 leaves a bias of about -0.06).
+    hp = dqn.HParams(lr=1e-2, exploration_fraction=0.0, eps_end=1.0)
     state, metrics = jax.jit(trainer.train)(jax.random.key(0), hp)
     table = np.asarray(state.params).reshape(N_STATES, N_ACTIONS)
     q_star = optimal_q()
-    # Q* ranges over about 2.5 to 3.9 here; Adam at a constant step leaves a small jitter.
+    # Q* ranges over about 2.5 to 3.9 here.
     np.testing.assert_allclose(table, q_star, atol=0.15)
     np.testing.assert_array_equal(table.argmax(1), q_star.argmax(1))
     assert np.asarray(metrics["updates"]).sum() == (24_000 - 200) // 4 + 2  # warm-up excluded
