@@ -386,3 +386,25 @@ def test_sweep_result_select_keeps_the_chosen_runs_in_order():
     np.testing.assert_array_equal(np.asarray(part.state["step"]), [2, 0])
     np.testing.assert_array_equal(part.final("score"), [5.0, 1.0])
     assert part.wall_time_s == 1.5
+
+
+def test_unrolled_threefry_gives_the_same_bits():
+    script = textwrap.dedent(
+        """
+        import jax, numpy as np
+        def draw(k):
+            split = jax.random.key_data(jax.random.split(k, 5))
+            return jax.random.bits(k, (1000,)), split, jax.random.normal(k, (3,))
+        key = jax.random.key(7)
+        rolled = [np.asarray(x) for x in jax.jit(draw)(key)]
+        assert " while(" in jax.jit(draw).lower(key).compile().as_text()
+        from dcjax import sweep
+        assert sweep.unroll_threefry_on_cpu()
+        again = lambda k: draw(k)  # a new function: traced and lowered anew
+        assert " while(" not in jax.jit(again).lower(key).compile().as_text()
+        for a, b in zip(rolled, jax.jit(again)(key)):
+            np.testing.assert_array_equal(a, np.asarray(b))
+        print("ok")
+        """
+    )
+    _run_ok(script, timeout=120)
