@@ -47,8 +47,9 @@ def jax_throughput(env: Environment, params, num_envs: int, steps: int, repeats:
         def body(state, key_t):
             key_a, key_s = jax.random.split(key_t)
             action = jax.random.randint(key_a, shape, 0, space.n)
-            _, state, reward, *_ = step(jax.random.split(key_s, local), state, action, params)
-            return state, reward.sum()
+            obs, state, reward, *_ = step(jax.random.split(key_s, local), state, action, params)
+            # The observation is part of the step: summed, so XLA cannot drop its computation.
+            return state, reward.sum() + obs.sum()
 
         _, rewards = jax.lax.scan(body, state, jax.random.split(key, steps))
         return rewards.sum(keepdims=True)
