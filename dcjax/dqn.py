@@ -369,8 +369,9 @@ def make_train(
     def learn(state: TrainState, hp: HParams, key, active):
         """``config.updates_per_step`` updates, in a loop rather than unrolled: unrolled, XLA
         fused each update's parameter arithmetic into the next update's consumers, which
-        recomputed it (measured: 1.27x the time of a whole crosswalk run). The stored
-        transitions are only read here, so they stay out of the loop's carry."""
+        recomputed it (measured: one crosswalk run 1.2x faster as a loop, 1.4x with two
+        threads). The stored transitions (286 MB for the crosswalk) are only read here, so they
+        stay out of the loop's carry, which XLA may copy."""
         rows = state.buffer.rows
 
         def body(i, carry):
