@@ -152,6 +152,7 @@ def learned_metrics(metrics: dict, i: int, chunk: int, params: cw.CrosswalkParam
 def single(seeds: int, budget: int, out: Path, num_envs: int = 16) -> dict:
     train_params, eval_params = cw.single_pedestrian("train"), cw.single_pedestrian("eval")
     env, qmodel, network = network_for(train_params, dqn.CROSSWALK_HIDDEN["single"])
+    network = {**network, "method": "single"}  # so that `evaluate` and `render` reload it
     config = dqn.crosswalk_config(budget, num_envs=num_envs)
     trainer = dqn.make_train(config, env, qmodel, train_params, eval_params)
     hp = dqn.CROSSWALK_HPARAMS["single"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -69,6 +70,10 @@ def test_crosswalk_single_command(tmp_path):
     qmodel, params, config = _reload(payload["checkpoints"][1])
     assert config["network"]["obs_shape"] == [4, 4] and config["run"] == {"seed": 1}
     assert qmodel.apply(params, jnp.zeros((4, 4))).shape == (4,)
+    # Its checkpoints reload in the crosswalk commands (evaluate, render).
+    metrics = cw_exp.evaluate_checkpoint(Path(payload["checkpoints"][1]), episodes=20)
+    assert metrics["method"] == "single"
+    assert metrics["crash"] + metrics["success"] + metrics["timeout"] == pytest.approx(1.0)
 
 
 def test_training_commands_refuse_bad_budgets(tmp_path):
