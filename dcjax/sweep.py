@@ -143,13 +143,13 @@ def use_cpu_cores(
     count: int | None = None, threads: int | None = None, tree_reductions: bool = False
 ) -> int:
     """Make ``count`` CPU cores (default: all) separate JAX devices, so that sweeps spread
-    their runs over them (measured on 2 cores: 4 crosswalk runs vmapped, 31k samples/s on one
-    device, 59k on two). Call it before JAX's first computation; returns the device count.
+    their runs over them (measured on 2 cores: 5 crosswalk runs vmapped, 40.7k samples/s on one
+    device, 86.8k on two). Call it before JAX's first computation; returns the device count.
 
     ``threads``: the size of XLA's CPU thread pool, which all devices share (default: one
     thread per core). A training run is thousands of tiny operations in a row, and with two
     threads XLA hands them back and forth between the cores: one device with one thread ran
-    one crosswalk DQN run 1.6x faster on the 2-core machine (32k samples/s against 20k), while
+    one crosswalk DQN run 1.5x faster on the 2-core machine (54.1k samples/s against 35.5k), while
     two devices need two threads (with one, they take turns). XLA splits large reductions by
     thread count, so results differ in the last bits between thread settings (as they do
     between ``vmap`` widths); a given setting always gives the same results.
