@@ -373,18 +373,20 @@ def make_train(
         threads). The stored transitions (286 MB for the crosswalk) are only read here, so they
         stay out of the loop's carry, which XLA may copy."""
         rows = state.buffer.rows
+        placeholder = jnp.zeros((0,) + rows.shape[1:], rows.dtype)
 
         def body(i, carry):
             state, loss_sum, td_sum = carry
-            state = state.replace(buffer=state.buffer.replace(rows=rows))
-            state, (loss, td) = update(state, hp, jax.random.fold_in(key, i), active)
-            return _without_rows(state), loss_sum + loss, td_sum + td
+            state, (loss, td) = update(
+                _with_rows(state, rows), hp, jax.random.fold_in(key, i), active
+            )
+            return _with_rows(state, placeholder), loss_sum + loss, td_sum + td
 
         zero = jnp.float32(0.0)
         state, loss_sum, td_sum = jax.lax.fori_loop(
-            0, config.updates_per_step, body, (_without_rows(state), zero, zero)
+            0, config.updates_per_step, body, (_with_rows(state, placeholder), zero, zero)
         )
-        return state.replace(buffer=state.buffer.replace(rows=rows)), loss_sum, td_sum
+        return _with_rows(state, rows), loss_sum, td_sum
 
     # -- one vector step: act, store, learn --------------------------------------------------
     def vector_step(carry, step_index):
@@ -491,10 +493,9 @@ def make_train(
     )
 
 
-def _without_rows(state: TrainState) -> TrainState:
-    """The state with an empty placeholder for the replay buffer's stored transitions."""
-    rows = state.buffer.rows
-    return state.replace(buffer=state.buffer.replace(rows=jnp.zeros((0,) + rows.shape[1:])))
+def _with_rows(state: TrainState, rows: jax.Array) -> TrainState:
+    """The state with ``rows`` as the replay buffer's stored transitions."""
+    return state.replace(buffer=state.buffer.replace(rows=rows))
 
 
 def _reward_example(env: Environment, params) -> jax.Array:

@@ -560,10 +560,13 @@ def cos_sin_turns(t: jax.Array) -> tuple[jax.Array, jax.Array]:
     x2 = x * x
     sin_x = x * _horner(_SIN_COEFFS, x2)
     cos_x = _horner(_COS_COEFFS, x2)
-    q = quarters.astype(jnp.int32) & 3  # the quarter turn modulo a whole turn
-    cos = jnp.where(q == 0, cos_x, jnp.where(q == 1, -sin_x, jnp.where(q == 2, -cos_x, sin_x)))
-    sin = jnp.where(q == 0, sin_x, jnp.where(q == 1, cos_x, jnp.where(q == 2, -sin_x, -cos_x)))
-    return cos, sin
+    q = quarters.astype(jnp.int32)
+    # Rotate (cos x, sin x) by q quarter turns: an odd q swaps them (negating the cosine),
+    # q = 2 or 3 (mod 4) negates both.
+    odd, half = (q & 1) == 1, (q & 2) == 2
+    cos = jnp.where(odd, -sin_x, cos_x)
+    sin = jnp.where(odd, cos_x, sin_x)
+    return jnp.where(half, -cos, cos), jnp.where(half, -sin, sin)
 
 
 def _horner(coeffs: tuple[float, ...], z: jax.Array) -> jax.Array:
