@@ -23,6 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs_jax import sampling
+
 Params = TypeVar("Params")
 State = TypeVar("State")
 
@@ -141,7 +143,7 @@ class Environment(Generic[State, Params]):
         Returns the reset observation and state for finished episodes; the transition's own
         next observation is ``info["final_obs"]``.
         """
-        key_step, key_reset = jax.random.split(key)
+        key_step, key_reset = jax.random.split(sampling.materialise_key(key))
         obs, next_state, reward, terminated, truncated, info = self.step(
             key_step, state, action, params
         )

@@ -159,7 +159,8 @@ def _buffer_size(lanes: int, fraction: float = _BUFFER_FRACTION) -> int:
 
 
 def _rejection_driver(
-    consts: dict[str, jax.Array],
+    inputs: dict[str, jax.Array],
+    make_consts: Callable[..., dict[str, jax.Array]],
     seed0: jax.Array,
     seed1: jax.Array,
     propose: Callable[[dict, jax.Array, jax.Array], tuple[jax.Array, jax.Array]],
@@ -169,12 +170,13 @@ def _rejection_driver(
 ) -> jax.Array:
     """Run a transformed-rejection sampler over flat lanes.
 
-    ``propose(consts, u, v) -> (k, squeezed)``: one proposal and its cheap squeeze test.
-    ``accept(consts, k, u, v) -> accepted``: the full acceptance test of that proposal (the
-    driver accepts ``squeezed | accepted``). ``invert(consts, u) -> k``: the inversion sampler for
-    lanes with ``consts["small"]``; lanes with ``consts["zero"]`` are known to be 0 and skip
-    both. All arrays are flat ``(lanes,)``. Returns the sample per lane (float32,
-    integer-valued).
+    ``make_consts(**inputs)``: the sampler's per-lane constants from its inputs (the mean, or n
+    and p), with boolean ``"small"`` (lanes for the inversion sampler) and ``"zero"`` (lanes
+    known to be 0). ``propose(consts, u, v) -> (k, squeezed)``: one proposal and its cheap
+    squeeze test. ``accept(consts, k, u, v) -> accepted``: the full acceptance test of that
+    proposal (the driver accepts ``squeezed | accepted``; an accepted k is >= 0).
+    ``invert(consts, u) -> k``: the inversion sampler. All arrays are flat ``(lanes,)``. Returns
+    the sample per lane (float32, integer-valued).
 
     Attempt j of a lane always uses the uniforms of counters (2j, 2j + 1), so the result of a
     lane does not depend on how the lanes were batched. Every lane runs attempt 0's proposal
@@ -182,37 +184,40 @@ def _rejection_driver(
     a buffer of a quarter of the lanes, where the full tests of the first attempts run
     unrolled (XLA's CPU while loops are slow) and a loop finishes the rare lane rejected every
     time; a further round runs only if more lanes than the buffer holds need it.
+
+    Why the buffer carries one array with -1 for "not yet accepted" rather than a sample and a
+    flag: XLA's CPU compiler fuses the elementwise acceptance tests into every consumer, so
+    each extra consumer (a flag, an argmax over attempts, a gather of the chosen attempt)
+    recomputes all of them; measured, that was 40% of the fisheries step.
     """
     lanes = seed0.shape[0]
-    small = consts["small"]
-    zero = consts["zero"]
+    consts = make_consts(**inputs)
+    small, zero = consts["small"], consts["zero"]
     value, squeezed = propose(consts, _uniform(seed0, seed1, 0), _uniform(seed0, seed1, 1))
     pending = (~squeezed | small) & ~zero
     size = _buffer_size(lanes, fraction)
-    counters = 2 * jnp.arange(_FULL_WIDTH_ATTEMPTS, dtype=jnp.uint32)
 
-    def settle(sub, s0, s1, valid):
+    def settle(sub_inputs, s0, s1, valid):
         """The sample of every buffered lane: rejection for most, inversion for small ones.
-        Padding lanes (``~valid``) count as accepted at once: their results are dropped."""
-        wide = jax.tree.map(lambda c: c[:, None], sub)
-        s0w, s1w = s0[:, None], s1[:, None]
-        u, v = _uniform(s0w, s1w, counters), _uniform(s0w, s1w, counters + 1)
-        k, squeezed = propose(wide, u, v)
-        ok = squeezed | accept(wide, k, u, v) | wide["small"]
-        first = jnp.argmax(ok, axis=1)
-        k_sub = jnp.take_along_axis(k, first[:, None], axis=1)[:, 0]
-        done = jnp.any(ok, axis=1) | ~valid
+        Padding lanes (``~valid``) count as settled at once: their results are dropped."""
+        sub = make_consts(**sub_inputs)
+        small = sub["small"] & valid
+        k_sub = jnp.where(small | ~valid, 0.0, -1.0)
+        for j in range(_FULL_WIDTH_ATTEMPTS):
+            u, v = _uniform(s0, s1, 2 * j), _uniform(s0, s1, 2 * j + 1)
+            k, squeezed = propose(sub, u, v)
+            ok = squeezed | accept(sub, k, u, v)
+            k_sub = jnp.where((k_sub < 0) & ok, k, k_sub)
 
         def body(c):  # rejected in every unrolled attempt: about 1e-3 of the buffered lanes
-            j, k_sub, done = c
+            j, k_sub = c
             u, v = _uniform(s0, s1, 2 * j), _uniform(s0, s1, 2 * j + 1)
             k_new, squeezed = propose(sub, u, v)
             ok = squeezed | accept(sub, k_new, u, v)
-            return j + 1, jnp.where(ok & ~done, k_new, k_sub), done | ok
+            return j + 1, jnp.where((k_sub < 0) & ok, k_new, k_sub)
 
-        start = (jnp.uint32(_FULL_WIDTH_ATTEMPTS), k_sub, done)
-        _, k_sub, _ = jax.lax.while_loop(lambda c: ~jnp.all(c[2]), body, start)
-        small = sub["small"] & valid
+        start = (jnp.uint32(_FULL_WIDTH_ATTEMPTS), k_sub)
+        _, k_sub = jax.lax.while_loop(lambda c: jnp.any(c[1] < 0), body, start)
         return jax.lax.cond(
             jnp.any(small),
             lambda k: jnp.where(small, invert(sub, _uniform(s0, s1, 0)), k),
@@ -222,15 +227,25 @@ def _rejection_driver(
 
     def round_body(c):
         value, pending = c
-        (idx,) = jnp.nonzero(pending, size=size, fill_value=0)
-        valid = jnp.arange(size) < jnp.sum(pending)
-        sub = jax.tree.map(lambda x: x[idx], consts)
-        k_sub = settle(sub, seed0[idx], seed1[idx], valid)
+        idx, valid = _compact(pending, size)
+        sub_inputs = jax.tree.map(lambda x: x[idx], inputs)
+        k_sub = settle(sub_inputs, seed0[idx], seed1[idx], valid)
         target = jnp.where(valid, idx, lanes)  # padding writes are dropped
         return value.at[target].set(k_sub, mode="drop"), pending.at[target].set(False, mode="drop")
 
     value, _ = jax.lax.while_loop(lambda c: jnp.any(c[1]), round_body, (value, pending))
     return jnp.where(zero, 0.0, value)
+
+
+def _compact(mask: jax.Array, size: int) -> tuple[jax.Array, jax.Array]:
+    """The indices of the first ``size`` true lanes of ``mask``, in order, padded with 0, and
+    which of the ``size`` slots hold one. ``jnp.nonzero(mask, size=size)`` computes the same
+    with two prefix sums and a scatter-add; here one prefix sum places each lane's index."""
+    slot = jnp.cumsum(mask.astype(jnp.int32)) - 1
+    target = jnp.where(mask & (slot < size), slot, size)  # slot ``size`` is dropped
+    lanes = jnp.arange(mask.shape[0], dtype=jnp.int32)
+    idx = jnp.zeros(size, jnp.int32).at[target].set(lanes, mode="drop")
+    return idx, jnp.arange(size) < slot[-1] + 1
 
 
 def _inversion(p0: jax.Array, ratio: Callable[[int], jax.Array], u: jax.Array) -> jax.Array:
@@ -256,10 +271,9 @@ def _inversion(p0: jax.Array, ratio: Callable[[int], jax.Array], u: jax.Array) -
 # Poisson
 
 
-def _poisson_flat(seed0, seed1, lam):
-    lam = lam.astype(jnp.float32)
+def _poisson_consts(lam):
     b = 0.931 + 2.53 * jnp.sqrt(lam)
-    consts = {
+    return {
         "lam": lam,
         "a": -0.059 + 0.02483 * b,
         "b": b,
@@ -267,6 +281,10 @@ def _poisson_flat(seed0, seed1, lam):
         "small": lam < _SMALL_MEAN,
         "zero": lam <= 0.0,
     }
+
+
+def _poisson_flat(seed0, seed1, lam):
+    lam = lam.astype(jnp.float32)
 
     def propose(c, u01, v):
         u = u01 - 0.5
@@ -285,22 +303,19 @@ def _poisson_flat(seed0, seed1, lam):
         lam_c = jnp.minimum(c["lam"], _SMALL_MEAN)
         return _inversion(jnp.exp(-lam_c), lambda j: lam_c / np.float32(j + 1.0), u)
 
-    return _rejection_driver(consts, seed0, seed1, propose, accept, invert)
+    return _rejection_driver({"lam": lam}, _poisson_consts, seed0, seed1, propose, accept, invert)
 
 
 # --------------------------------------------------------------------------------------------
 # Binomial
 
 
-def _binomial_flat(seed0, seed1, n, p, fraction=_BUFFER_FRACTION):
-    n = n.astype(jnp.float32)
-    p = p.astype(jnp.float32)
-    flip = p > 0.5
-    pp = jnp.where(flip, 1.0 - p, p)  # BTRS and the inversion both want p <= 1/2
+def _binomial_consts(n, pp):
+    """Constants of BTRS for ``n`` trials with success probability ``pp <= 1/2``."""
     pp_safe = jnp.clip(pp, 1e-12, 0.5)
     spq = jnp.sqrt(n * pp_safe * (1.0 - pp_safe))
     b = 1.15 + 2.53 * spq
-    consts = {
+    return {
         "n": n,
         "p": pp_safe,
         "a": -0.0873 + 0.0248 * b + 0.01 * pp_safe,
@@ -311,6 +326,13 @@ def _binomial_flat(seed0, seed1, n, p, fraction=_BUFFER_FRACTION):
         # Nothing to draw: an empty total (the fisheries' masked reset) or p = 0 or 1.
         "zero": (n <= 0.0) | (pp <= 0.0),
     }
+
+
+def _binomial_flat(seed0, seed1, n, p, fraction=_BUFFER_FRACTION):
+    n = n.astype(jnp.float32)
+    p = p.astype(jnp.float32)
+    flip = p > 0.5
+    pp = jnp.where(flip, 1.0 - p, p)  # BTRS and the inversion both want p <= 1/2
 
     def propose(c, u01, v):
         u = u01 - 0.5
@@ -336,7 +358,8 @@ def _binomial_flat(seed0, seed1, n, p, fraction=_BUFFER_FRACTION):
         p0 = jnp.exp(n_c * jnp.log1p(-p_c))
         return jnp.minimum(_inversion(p0, ratio, u), n_c)
 
-    k = _rejection_driver(consts, seed0, seed1, propose, accept, invert, fraction)
+    inputs = {"n": n, "pp": pp}
+    k = _rejection_driver(inputs, _binomial_consts, seed0, seed1, propose, accept, invert, fraction)
     return jnp.where(flip, n - k, k)
 
 
@@ -429,7 +452,8 @@ SAMPLERS = ("exact", "normal")
 
 
 def _key_words(key: jax.Array) -> jax.Array:
-    return jax.random.bits(key, (1, 2), jnp.uint32)
+    # Stored once: otherwise every lane's hash would recompute the threefry rounds behind them.
+    return materialise(jax.random.bits(key, (1, 2), jnp.uint32))
 
 
 def poisson(key: jax.Array, lam: jax.Array, sampler: str = "exact") -> jax.Array:
@@ -508,28 +532,64 @@ _MATERIALISE_WIDTH = 128
 
 
 def materialise(x: jax.Array) -> jax.Array:
-    """``x`` unchanged (bit for bit, for finite float32 values), computed once.
+    """``x`` unchanged (bit for bit: float32 values that are finite, or any integers),
+    computed once.
 
     XLA's CPU compiler fuses an elementwise computation into each of its consumers, which
     then recompute it for every element they read: a few integer hashes per uniform become
-    dozens when one draw feeds a pedestrian's position, its visibility and its observation.
+    dozens when one draw feeds a pedestrian's position, its visibility and its observation,
+    and a key's threefry rounds run again in every lane of every sampler that hashes it.
     The output of a matrix product is always stored, so ``x`` goes through a product with the
     identity over its last axis (in rows of 128 if longer), exact since each output has one
-    nonzero term. Measured: one crosswalk reset of 80 environments 53 -> 28 us on the 2-core
-    machine.
+    nonzero term (integers wrap around, so also for unsigned ones). Measured: one crosswalk
+    reset of 80 environments 53 -> 28 us on the 2-core machine.
     """
-    x = jnp.asarray(x, jnp.float32)
+    x = jnp.asarray(x)
+    if jnp.issubdtype(x.dtype, jnp.integer):
+        return _materialise_bits(x)
+    x = x.astype(jnp.float32)
     if x.ndim == 0:
         return x
     width = x.shape[-1]
     if width <= _MATERIALISE_WIDTH:
-        return jnp.matmul(x, np.eye(width, dtype=np.float32), precision=_HIGHEST)
+        return jnp.matmul(x, np.eye(width, dtype=x.dtype), precision=_HIGHEST)
     size = x.size
     rows = -(-size // _MATERIALISE_WIDTH)
     flat = jnp.pad(x.reshape(-1), (0, rows * _MATERIALISE_WIDTH - size))
-    eye = np.eye(_MATERIALISE_WIDTH, dtype=np.float32)
+    eye = np.eye(_MATERIALISE_WIDTH, dtype=x.dtype)
     out = jnp.matmul(flat.reshape(rows, _MATERIALISE_WIDTH), eye, precision=_HIGHEST)
     return out.reshape(-1)[:size].reshape(x.shape)
+
+
+def materialise_key(key: jax.Array) -> jax.Array:
+    """A JAX key (typed or raw uint32) computed once: see :func:`materialise`.
+
+    For keys made by ``jax.random.split(key, n)`` in a loop that then vmaps an environment
+    over them: XLA would otherwise fuse that split into every use of the environment's own
+    keys, running both threefry levels again for each (measured: 15% of a fisheries step).
+    """
+    if not jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        return materialise(key)
+    data = materialise(jax.random.key_data(key))
+    return jax.random.wrap_key_data(data, impl=jax.random.key_impl(key))
+
+
+def _materialise_bits(x: jax.Array) -> jax.Array:
+    """:func:`materialise` for 32-bit integers, as two exact float halves of 16 bits each.
+
+    Not an integer product: XLA's CPU compiler removes an integer product with the identity
+    (after splitting it over a concatenated operand, as threefry's output is), and integer
+    products run without vector instructions anyway.
+    """
+    if x.dtype.itemsize != 4 or x.ndim == 0:
+        raise ValueError(
+            f"materialise takes 32-bit integers with >= 1 axis, got {x.dtype}{x.shape}"
+        )
+    bits = jax.lax.bitcast_convert_type(x, _U32)
+    halves = jnp.stack([bits >> 16, bits & _U32(0xFFFF)], axis=-1).astype(jnp.float32)
+    halves = materialise(halves.reshape(*x.shape[:-1], 2 * x.shape[-1]))
+    halves = halves.reshape(*x.shape, 2).astype(_U32)
+    return jax.lax.bitcast_convert_type((halves[..., 0] << 16) | halves[..., 1], x.dtype)
 
 
 def box_muller(u1: jax.Array, u2: jax.Array) -> tuple[jax.Array, jax.Array]:

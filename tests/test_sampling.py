@@ -151,3 +151,36 @@ def test_materialise_is_the_identity_bit_for_bit(shape):
     out = jax.jit(sampling.materialise)(x)
     assert out.shape == x.shape and out.dtype == jnp.float32
     np.testing.assert_array_equal(np.asarray(out), np.asarray(x))
+
+
+@pytest.mark.parametrize("dtype", [jnp.uint32, jnp.int32])
+@pytest.mark.parametrize("shape", [(1,), (5, 2), (300,)])
+def test_materialise_integers_bit_for_bit(dtype, shape):
+    # Every bit pattern class: threefry words, extremes, and values around 2^16.
+    words = jax.random.bits(jax.random.key(1), shape, jnp.uint32)
+    edges = np.array([0, 1, 0xFFFF, 0x10000, 0x7FFFFFFF, 0x80000000, 0xFFFFFFFF], np.uint32)
+    words = words.reshape(-1).at[: min(words.size, 7)].set(edges[: min(words.size, 7)])
+    x = jax.lax.bitcast_convert_type(words.reshape(shape), dtype)
+    out = jax.jit(sampling.materialise)(x)
+    assert out.dtype == x.dtype
+    np.testing.assert_array_equal(np.asarray(out), np.asarray(x))
+
+
+def test_materialise_key_keeps_the_key():
+    keys = jax.random.split(jax.random.key(5), 4)
+    out = jax.jit(jax.vmap(sampling.materialise_key))(keys)
+    np.testing.assert_array_equal(jax.random.key_data(out), jax.random.key_data(keys))
+    assert jax.random.key_impl(out) == jax.random.key_impl(keys)
+    raw = jax.random.PRNGKey(3)
+    np.testing.assert_array_equal(sampling.materialise_key(raw), raw)
+
+
+@pytest.mark.parametrize("size", [1, 4, 64])
+def test_compact_matches_nonzero(size):
+    mask = jax.random.uniform(jax.random.key(size), (200,)) < 0.1
+    idx, valid = jax.jit(sampling._compact, static_argnums=1)(mask, size)
+    (ref,) = np.nonzero(np.asarray(mask))
+    count = min(len(ref), size)
+    np.testing.assert_array_equal(np.asarray(valid), np.arange(size) < count)
+    np.testing.assert_array_equal(np.asarray(idx)[:count], ref[:count])
+    assert (np.asarray(idx)[count:] == 0).all()
