@@ -40,7 +40,7 @@ class Discrete:
     n: int
 
     def sample(self, key: jax.Array) -> jax.Array:
-        return jax.random.randint(key, (), 0, self.n)
+        return sampling.uniform_int(key, (), self.n)
 
     def contains(self, x) -> bool:
         x = np.asarray(x)
@@ -55,7 +55,7 @@ class MultiDiscrete:
     n: int
 
     def sample(self, key: jax.Array) -> jax.Array:
-        return jax.random.randint(key, (self.num_agents,), 0, self.n)
+        return sampling.uniform_int(key, (self.num_agents,), self.n)
 
     def contains(self, x) -> bool:
         x = np.asarray(x)

@@ -93,7 +93,11 @@ _STIRLERR = _stirlerr_table()
 def stirlerr(k: jax.Array) -> jax.Array:
     """``log(k!) - [(k + 1/2) log k - k + log(2 pi)/2]`` for integer-valued k >= 1."""
     k = jnp.asarray(k, jnp.float32)
-    table = jnp.asarray(_STIRLERR)[jnp.clip(k, 0, 15).astype(jnp.int32)]
+    # A chain of selects rather than a table gather: XLA's CPU loops run gathers one element
+    # at a time, and the gather would keep the whole fused log-probability loop scalar.
+    table = jnp.float32(_STIRLERR[15])
+    for i in range(14, 0, -1):
+        table = jnp.where(k == i, jnp.float32(_STIRLERR[i]), table)
     k2 = jnp.maximum(k, 1.0) ** 2
     series = (1 / 12 - (1 / 360 - (1 / 1260 - (1 / 1680) / k2) / k2) / k2) / jnp.maximum(k, 1.0)
     return jnp.where(k <= 15, table, series)
@@ -185,16 +189,17 @@ def _rejection_driver(
     unrolled (XLA's CPU while loops are slow) and a loop finishes the rare lane rejected every
     time; a further round runs only if more lanes than the buffer holds need it.
 
-    Why the buffer carries one array with -1 for "not yet accepted" rather than a sample and a
-    flag: XLA's CPU compiler fuses the elementwise acceptance tests into every consumer, so
-    each extra consumer (a flag, an argmax over attempts, a gather of the chosen attempt)
-    recomputes all of them; measured, that was 40% of the fisheries step.
+    Why the rounds and the buffer carry one array with -1 for "not yet accepted" rather than a
+    sample and a flag: XLA's CPU compiler fuses the elementwise acceptance tests into every
+    consumer, so each extra consumer (a flag, an argmax over attempts, a gather of the chosen
+    attempt) recomputes all of them; measured, that was 40% of the fisheries step.
     """
     lanes = seed0.shape[0]
     consts = make_consts(**inputs)
     small, zero = consts["small"], consts["zero"]
     value, squeezed = propose(consts, _uniform(seed0, seed1, 0), _uniform(seed0, seed1, 1))
-    pending = (~squeezed | small) & ~zero
+    # -1: not settled yet (accepted samples are >= 0)
+    value = jnp.where(zero, 0.0, jnp.where(squeezed & ~small, value, -1.0))
     size = _buffer_size(lanes, fraction)
 
     def settle(sub_inputs, s0, s1, valid):
@@ -225,16 +230,14 @@ def _rejection_driver(
             k_sub,
         )
 
-    def round_body(c):
-        value, pending = c
-        idx, valid = _compact(pending, size)
+    def round_body(value):
+        idx, valid = _compact(value < 0, size)
         sub_inputs = jax.tree.map(lambda x: x[idx], inputs)
         k_sub = settle(sub_inputs, seed0[idx], seed1[idx], valid)
         target = jnp.where(valid, idx, lanes)  # padding writes are dropped
-        return value.at[target].set(k_sub, mode="drop"), pending.at[target].set(False, mode="drop")
+        return value.at[target].set(k_sub, mode="drop")
 
-    value, _ = jax.lax.while_loop(lambda c: jnp.any(c[1]), round_body, (value, pending))
-    return jnp.where(zero, 0.0, value)
+    return jax.lax.while_loop(lambda value: jnp.any(value < 0), round_body, value)
 
 
 def _compact(mask: jax.Array, size: int) -> tuple[jax.Array, jax.Array]:
@@ -526,6 +529,29 @@ def uniform(key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
     words = jax.random.bits(key, (2,), jnp.uint32)
     counter = jnp.arange(math.prod(shape), dtype=_U32).reshape(shape)
     return materialise(_uniform(words[0], words[1], counter))
+
+
+def uniform_int(key: jax.Array, shape: tuple[int, ...], n: int) -> jax.Array:
+    """Integers on ``0 .. n - 1``, int32, one 32-bit threefry word each.
+
+    ``jax.random.randint`` draws two words per value and reduces them modulo the span, which
+    measured 7x the cost of the words alone (162 ns of a 1.3 us fisheries step for 10
+    actions). Here a power-of-two ``n`` takes the top bits, exactly uniform; any other ``n``
+    (below 2^16) takes the top 32 bits of ``word * n`` (Lemire's multiply-shift, without its
+    rejection step): each value's probability is within ``1 / 2^32`` of ``1 / n``.
+    """
+    if not isinstance(n, int | np.integer) or not 1 <= n < 2**16:
+        raise ValueError(f"n must be an int in [1, 65536), got {n!r}")
+    n = int(n)
+    if n == 1:
+        return jnp.zeros(shape, jnp.int32)
+    bits = jax.random.bits(key, shape, _U32)
+    if n & (n - 1) == 0:
+        return (bits >> (32 - n.bit_length() + 1)).astype(jnp.int32)
+    # floor(bits * n / 2^32) in 32-bit arithmetic: bits = hi * 2^16 + lo.
+    high = (bits >> 16) * _U32(n)
+    low = (bits & _U32(0xFFFF)) * _U32(n)
+    return ((high + (low >> 16)) >> 16).astype(jnp.int32)
 
 
 _MATERIALISE_WIDTH = 128

@@ -184,3 +184,23 @@ def test_compact_matches_nonzero(size):
     np.testing.assert_array_equal(np.asarray(valid), np.arange(size) < count)
     np.testing.assert_array_equal(np.asarray(idx)[:count], ref[:count])
     assert (np.asarray(idx)[count:] == 0).all()
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 7, 10, 1000, 65535])
+def test_uniform_int_is_the_top_bits_of_word_times_n(n):
+    key = jax.random.key(n)
+    out = np.asarray(sampling.uniform_int(key, (5000,), n))
+    words = np.asarray(jax.random.bits(key, (5000,), jnp.uint32)).astype(np.uint64)
+    expected = np.zeros(5000, np.uint64) if n == 1 else (words * n) >> 32
+    np.testing.assert_array_equal(out, expected.astype(np.int32))
+    assert out.dtype == np.int32
+
+
+def test_uniform_int_frequencies_and_bad_n():
+    x = np.asarray(sampling.uniform_int(jax.random.key(0), (60000,), 6))
+    freq = np.bincount(x, minlength=6) / x.size
+    # 5 binomial standard errors
+    assert np.all(np.abs(freq - 1 / 6) < 5 * np.sqrt((1 / 6) * (5 / 6) / x.size))
+    for bad in (0, 2**16, 2.0):
+        with pytest.raises(ValueError, match="n must be"):
+            sampling.uniform_int(jax.random.key(0), (3,), bad)
