@@ -184,10 +184,11 @@ def _rejection_driver(
 
     Attempt j of a lane always uses the uniforms of counters (2j, 2j + 1), so the result of a
     lane does not depend on how the lanes were batched. Every lane runs attempt 0's proposal
-    and squeeze (about 78% stop there). The rest, and the small-mean lanes, are compacted into
-    a buffer of a quarter of the lanes, where the full tests of the first attempts run
-    unrolled (XLA's CPU while loops are slow) and a loop finishes the rare lane rejected every
-    time; a further round runs only if more lanes than the buffer holds need it.
+    and squeeze (about 78% stop there at healthy stocks, fewer at small means). The rest, and
+    the small-mean lanes, are compacted into a buffer of a quarter of the lanes, where the full
+    tests of the first attempts run unrolled (XLA's CPU while loops are slow) and a loop
+    finishes the rare lane rejected every time; a further round runs only if more lanes than
+    the buffer holds need it (half the calls with the random policy's depleted stocks).
 
     Why the rounds and the buffer carry one array with -1 for "not yet accepted" rather than a
     sample and a flag: XLA's CPU compiler fuses the elementwise acceptance tests into every
