@@ -382,17 +382,21 @@ def _flat_call(flat_fn, words, *arrays):
     return out.reshape(shape)
 
 
-def _make_batched(name: str, flat_fn):
+def _make_batched(name: str, flat_fn, impl=None, out_shape=lambda shape: shape):
     """``flat_fn`` as a primitive whose batching rule merges the batch into its lanes.
 
     A primitive rather than ``jax.custom_batching.custom_vmap``: custom_vmap traces the whole
     sampler again at every vmap level (the fisheries training program nests three), which was
     most of its tracing time; the primitive's sampler is traced once, when it is lowered.
+    ``impl(words, *arrays)`` replaces the default call of ``flat_fn`` on every lane;
+    ``out_shape`` maps the first array's shape to the output's.
     """
-    impl = functools.partial(_flat_call, flat_fn)
+    impl = functools.partial(_flat_call, flat_fn) if impl is None else impl
     prim = Primitive(f"dcjax_{name}")
     prim.def_impl(jax.jit(impl))
-    prim.def_abstract_eval(lambda words, *arrays: core.ShapedArray(arrays[0].shape, jnp.float32))
+    prim.def_abstract_eval(
+        lambda words, *arrays: core.ShapedArray(out_shape(arrays[0].shape), jnp.float32)
+    )
     mlir.register_lowering(prim, mlir.lower_fun(impl, multiple_results=False))
 
     def rule(args, dims):
@@ -443,12 +447,70 @@ def _binomial_normal_flat(seed0, seed1, n, p):
     return _with_small_exact(approx, small, lambda: _binomial_flat(seed0, seed1, n, p))
 
 
+def _sequential_multinomial(
+    words: jax.Array, total: jax.Array, bins: int, binomial_flat=None
+) -> jax.Array:
+    """Multinomial spreads of ``total`` (lanes,) over ``bins`` equal bins, (lanes, bins).
+
+    Sequential conditionals: bin i receives Binomial(remaining, 1 / (bins - i)) of what bins
+    0..i-1 left, draw i hashing (words, i) (one threefry call per spread, not fold_in). The
+    bins - 1 draws run as a ``lax.scan``, so the program holds one copy of the binomial
+    sampler (its compile time dominates the fisheries step). ``binomial_flat``: the flat
+    binomial sampler (default: the exact one)."""
+    lanes = total.shape[0]
+    binomial_flat = _binomial_flat if binomial_flat is None else binomial_flat
+
+    def draw(remaining, i):
+        p = 1.0 / (bins - i).astype(jnp.float32)
+        i = i.astype(_U32)
+        words_i = jnp.stack([_triple32(words[:, 0] ^ _triple32(i + _GOLDEN)), words[:, 1] + i], 1)
+        seed0, seed1 = _lane_seeds(words_i, jnp.zeros(lanes, _U32))
+        k = binomial_flat(seed0, seed1, remaining, jnp.full((lanes,), p))
+        return remaining - k, k
+
+    last, counts = jax.lax.scan(draw, total.astype(jnp.float32), jnp.arange(bins - 1))
+    return jnp.concatenate([counts.T, last[:, None]], axis=1)
+
+
+def _multinomial_call(bins: int, binomial_flat, words: jax.Array, total: jax.Array):
+    return _sequential_multinomial(words, total.reshape(words.shape[0]), bins, binomial_flat)
+
+
+def _sparse_multinomial_call(bins: int, words: jax.Array, total: jax.Array) -> jax.Array:
+    """``_sequential_multinomial`` of the lanes whose total is not 0, gathered into a buffer of
+    1/32 of the lanes (rounds until all are done); the others are 0. For the masked reset, where
+    about 2% of the environments start again: the spread's nine draws then run on that buffer
+    instead of on every environment."""
+    lanes = words.shape[0]
+    total = total.reshape(lanes)
+    size = _buffer_size(lanes, _SPARSE_BUFFER_FRACTION)
+
+    def chunk(c):
+        out, todo = c
+        idx, valid = _compact(todo, size)
+        counts = _sequential_multinomial(words[idx], jnp.where(valid, total[idx], 0.0), bins)
+        target = jnp.where(valid, idx, lanes)  # padding writes are dropped
+        return out.at[target].set(counts, mode="drop"), todo.at[target].set(False, mode="drop")
+
+    start = (jnp.zeros((lanes, bins), jnp.float32), total > 0)
+    return jax.lax.while_loop(lambda c: jnp.any(c[1]), chunk, start)[0]
+
+
+@functools.cache
+def _multinomial(bins: int, sampler: str, sparse: bool):
+    """The spread of one total per environment as a primitive, (1, 1) -> (1, bins)."""
+    if sparse and sampler == "exact":
+        impl = functools.partial(_sparse_multinomial_call, bins)
+    else:  # the normal approximation has no slow-path buffer to size
+        flat = {"exact": _binomial_flat, "normal": _binomial_normal_flat}[sampler]
+        impl = functools.partial(_multinomial_call, bins, flat)
+    name = f"multinomial_{sampler}{'_sparse' if sparse else ''}_{bins}"
+    return _make_batched(name, None, impl=impl, out_shape=lambda shape: (shape[0], bins))
+
+
 _BATCHED = {
     ("poisson", "exact"): _make_batched("poisson", _poisson_flat),
     ("binomial", "exact"): _make_batched("binomial", _binomial_flat),
-    ("binomial_sparse", "exact"): _make_batched(
-        "binomial_sparse", functools.partial(_binomial_flat, fraction=_SPARSE_BUFFER_FRACTION)
-    ),
     ("poisson", "normal"): _make_batched("poisson_normal", _poisson_normal_flat),
     ("binomial", "normal"): _make_batched("binomial_normal", _binomial_normal_flat),
 }
@@ -485,12 +547,11 @@ def multinomial_equal(
 ) -> jax.Array:
     """Spread ``total`` items over ``bins`` equally likely bins: exact Multinomial, int32 (bins,).
 
-    Sequential conditionals: bin i receives Binomial(remaining, 1 / (bins - i)) of what bins
-    0..i-1 left. The bins - 1 draws run as a ``lax.scan``, so the program holds one copy of the
-    binomial sampler (its compile time dominates the fisheries step), with one lane per draw.
+    Sequential conditionals (see ``_sequential_multinomial``), one lane per environment.
 
-    ``sparse=True`` sizes the sampler's slow-path buffer for batches where most totals are 0
-    (a masked reset); the samples are the same either way, only the cost differs.
+    ``sparse=True`` for batches where most totals are 0 (a masked reset): the environments
+    with a total to spread are gathered first, so the nine draws of 10 bins run on 1/32 of
+    them (measured: 4-7% of a fisheries step). The samples are the same either way.
     """
     if bins < 1:
         raise ValueError(f"bins must be >= 1, got {bins}")
@@ -498,21 +559,10 @@ def multinomial_equal(
     if bins == 1:
         return total.reshape(1)
 
-    words = _key_words(key)  # one threefry call; draw i hashes (words, i), not fold_in
-    # The normal approximation has no slow-path buffer to size.
-    binomial_fn = _BATCHED[
-        "binomial_sparse" if sparse and sampler == "exact" else "binomial", sampler
-    ]
-
-    def draw(remaining, i):
-        p = 1.0 / (bins - i).astype(jnp.float32)
-        i = i.astype(_U32)
-        words_i = jnp.stack([_triple32(words[:, 0] ^ _triple32(i + _GOLDEN)), words[:, 1] + i], 1)
-        k = binomial_fn(words_i, remaining.reshape(1, 1), p.reshape(1, 1))
-        return remaining - k.reshape(()).astype(jnp.int32), k.reshape(()).astype(jnp.int32)
-
-    last, counts = jax.lax.scan(draw, total, jnp.arange(bins - 1))
-    return jnp.concatenate([counts, last.reshape(1)])
+    counts = _multinomial(bins, sampler, bool(sparse))(
+        _key_words(key), total.astype(jnp.float32).reshape(1, 1)
+    )
+    return counts.reshape(bins).astype(jnp.int32)
 
 
 # --------------------------------------------------------------------------------------------

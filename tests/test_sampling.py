@@ -204,3 +204,15 @@ def test_uniform_int_frequencies_and_bad_n():
     for bad in (0, 2**16, 2.0):
         with pytest.raises(ValueError, match="n must be"):
             sampling.uniform_int(jax.random.key(0), (3,), bad)
+
+
+def test_sparse_multinomial_over_several_rounds_and_nested_vmap():
+    # 200 of 400 totals to spread, against a buffer of 64: four rounds of the sparse spread.
+    keys = jax.random.split(jax.random.key(8), 400)
+    total = jnp.where(jnp.arange(400) % 2 == 0, jnp.arange(400) * 37 % 20011, 0)
+    dense = jax.jit(jax.vmap(lambda k, t: sampling.multinomial_equal(k, t, 10)))(keys, total)
+    sparse = jax.jit(
+        jax.vmap(jax.vmap(lambda k, t: sampling.multinomial_equal(k, t, 10, sparse=True)))
+    )(keys.reshape(20, 20), total.reshape(20, 20))
+    np.testing.assert_array_equal(np.asarray(sparse).reshape(400, 10), np.asarray(dense))
+    assert np.all(np.asarray(dense).sum(axis=1) == np.asarray(total))
