@@ -16,6 +16,9 @@ What this module does instead, keeping the distribution exact:
   buffer of a quarter of the lanes where the full test and further attempts run, so that the
   expensive path costs a fraction of the batch. Each sampler is a primitive whose batching
   rule hands the whole vmapped batch to this routine, so it works per environment in user code.
+  XLA's CPU compiler recomputes a fused elementwise value in each of its consumers, so the
+  code keeps one consumer per expensive value (a -1 sentinel rather than a value and a flag)
+  and stores keys once (``materialise``); see ``_rejection_driver``.
 * **Randomness.** The uniforms of attempt ``j`` of lane ``r`` are a counter-based hash of
   (two words drawn from the caller's JAX key, r, j): the same key gives the same sample whether
   called alone, vmapped or inside a larger batch. The hash is Wellons' ``triple32`` applied
@@ -155,8 +158,8 @@ def _buffer_size(lanes: int, fraction: float = _BUFFER_FRACTION) -> int:
     """Lanes of the slow-path buffer, a multiple of 64: by default a quarter, above the ~22%
     that attempt 0's squeeze rejects at the fisheries' means (measured; a batch with more
     small-mean lanes takes further rounds). A sixth measured 10% slower on the fisheries step.
-    Batches where most lanes are empty (the masked reset) use 1/32. Small batches use every
-    lane."""
+    The masked reset's spread gathers its few non-empty environments into 1/32. Small batches
+    use every lane."""
     if lanes <= 4 * _MIN_BUFFER:
         return lanes
     return max(_MIN_BUFFER, -(-int(lanes * fraction) // _MIN_BUFFER) * _MIN_BUFFER)
@@ -170,7 +173,6 @@ def _rejection_driver(
     propose: Callable[[dict, jax.Array, jax.Array], tuple[jax.Array, jax.Array]],
     accept: Callable[[dict, jax.Array, jax.Array, jax.Array], jax.Array],
     invert: Callable[[dict, jax.Array], jax.Array],
-    fraction: float = _BUFFER_FRACTION,
 ) -> jax.Array:
     """Run a transformed-rejection sampler over flat lanes.
 
@@ -201,7 +203,7 @@ def _rejection_driver(
     value, squeezed = propose(consts, _uniform(seed0, seed1, 0), _uniform(seed0, seed1, 1))
     # -1: not settled yet (accepted samples are >= 0)
     value = jnp.where(zero, 0.0, jnp.where(squeezed & ~small, value, -1.0))
-    size = _buffer_size(lanes, fraction)
+    size = _buffer_size(lanes)
 
     def settle(sub_inputs, s0, s1, valid):
         """The sample of every buffered lane: rejection for most, inversion for small ones.
@@ -332,7 +334,7 @@ def _binomial_consts(n, pp):
     }
 
 
-def _binomial_flat(seed0, seed1, n, p, fraction=_BUFFER_FRACTION):
+def _binomial_flat(seed0, seed1, n, p):
     n = n.astype(jnp.float32)
     p = p.astype(jnp.float32)
     flip = p > 0.5
@@ -363,7 +365,7 @@ def _binomial_flat(seed0, seed1, n, p, fraction=_BUFFER_FRACTION):
         return jnp.minimum(_inversion(p0, ratio, u), n_c)
 
     inputs = {"n": n, "pp": pp}
-    k = _rejection_driver(inputs, _binomial_consts, seed0, seed1, propose, accept, invert, fraction)
+    k = _rejection_driver(inputs, _binomial_consts, seed0, seed1, propose, accept, invert)
     return jnp.where(flip, n - k, k)
 
 
