@@ -141,7 +141,9 @@ class Environment(Generic[State, Params]):
         """``step``, then a fresh episode wherever this one ended.
 
         Returns the reset observation and state for finished episodes; the transition's own
-        next observation is ``info["final_obs"]``.
+        next observation is ``info["final_obs"]``. The key is stored before use
+        (``sampling.materialise_key``, the same key): under vmap, XLA would otherwise fuse the
+        caller's ``split(key, n)`` into every random draw of the step and run it again there.
         """
         key_step, key_reset = jax.random.split(sampling.materialise_key(key))
         obs, next_state, reward, terminated, truncated, info = self.step(
