@@ -384,16 +384,14 @@ def _flat_call(flat_fn, words, *arrays):
     return out.reshape(shape)
 
 
-def _make_batched(name: str, flat_fn, impl=None, out_shape=lambda shape: shape):
-    """``flat_fn`` as a primitive whose batching rule merges the batch into its lanes.
+def _make_batched(name: str, impl, out_shape=lambda shape: shape):
+    """``impl(words, *arrays)`` as a primitive whose batching rule merges the batch into its
+    lanes; ``out_shape`` maps the first array's shape to the output's.
 
     A primitive rather than ``jax.custom_batching.custom_vmap``: custom_vmap traces the whole
     sampler again at every vmap level (the fisheries training program nests three), which was
     most of its tracing time; the primitive's sampler is traced once, when it is lowered.
-    ``impl(words, *arrays)`` replaces the default call of ``flat_fn`` on every lane;
-    ``out_shape`` maps the first array's shape to the output's.
     """
-    impl = functools.partial(_flat_call, flat_fn) if impl is None else impl
     prim = Primitive(f"dcjax_{name}")
     prim.def_impl(jax.jit(impl))
     prim.def_abstract_eval(
@@ -450,7 +448,7 @@ def _binomial_normal_flat(seed0, seed1, n, p):
 
 
 def _sequential_multinomial(
-    words: jax.Array, total: jax.Array, bins: int, binomial_flat=None
+    words: jax.Array, total: jax.Array, bins: int, binomial_flat=_binomial_flat
 ) -> jax.Array:
     """Multinomial spreads of ``total`` (lanes,) over ``bins`` equal bins, (lanes, bins).
 
@@ -460,7 +458,6 @@ def _sequential_multinomial(
     sampler (its compile time dominates the fisheries step). ``binomial_flat``: the flat
     binomial sampler (default: the exact one)."""
     lanes = total.shape[0]
-    binomial_flat = _binomial_flat if binomial_flat is None else binomial_flat
 
     def draw(remaining, i):
         p = 1.0 / (bins - i).astype(jnp.float32)
@@ -507,21 +504,24 @@ def _multinomial(bins: int, sampler: str, sparse: bool):
         flat = {"exact": _binomial_flat, "normal": _binomial_normal_flat}[sampler]
         impl = functools.partial(_multinomial_call, bins, flat)
     name = f"multinomial_{sampler}{'_sparse' if sparse else ''}_{bins}"
-    return _make_batched(name, None, impl=impl, out_shape=lambda shape: (shape[0], bins))
+    return _make_batched(name, impl, out_shape=lambda shape: (shape[0], bins))
+
+
+def _on_every_lane(flat_fn):
+    return functools.partial(_flat_call, flat_fn)
 
 
 _BATCHED = {
-    ("poisson", "exact"): _make_batched("poisson", _poisson_flat),
-    ("binomial", "exact"): _make_batched("binomial", _binomial_flat),
-    ("poisson", "normal"): _make_batched("poisson_normal", _poisson_normal_flat),
-    ("binomial", "normal"): _make_batched("binomial_normal", _binomial_normal_flat),
+    ("poisson", "exact"): _make_batched("poisson", _on_every_lane(_poisson_flat)),
+    ("binomial", "exact"): _make_batched("binomial", _on_every_lane(_binomial_flat)),
+    ("poisson", "normal"): _make_batched("poisson_normal", _on_every_lane(_poisson_normal_flat)),
+    ("binomial", "normal"): _make_batched("binomial_normal", _on_every_lane(_binomial_normal_flat)),
 }
 SAMPLERS = ("exact", "normal")
 
 
 def _key_words(key: jax.Array) -> jax.Array:
-    # Stored once: otherwise every lane's hash would recompute the threefry rounds behind them.
-    return materialise(jax.random.bits(key, (1, 2), jnp.uint32))
+    return jax.random.bits(key, (1, 2), jnp.uint32)
 
 
 def poisson(key: jax.Array, lam: jax.Array, sampler: str = "exact") -> jax.Array:
