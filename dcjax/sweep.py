@@ -140,7 +140,10 @@ def _gather(tree, num_runs: int, mesh: Mesh | None):
 
 
 def use_cpu_cores(
-    count: int | None = None, threads: int | None = None, tree_reductions: bool = False
+    count: int | None = None,
+    threads: int | None = None,
+    tree_reductions: bool = False,
+    nan_min_max: bool = False,
 ) -> int:
     """Make ``count`` CPU cores (default: all) separate JAX devices, so that sweeps spread
     their runs over them (measured on 2 cores: 5 crosswalk runs vmapped, 40.7k samples/s on one
@@ -163,6 +166,13 @@ def use_cpu_cores(
     reduce-windows slowly on a CPU: without it a whole crosswalk DQN run is 8-13% faster on the
     2-core machine (benchmarks/). Also a rounding difference, so also a setting to keep fixed.
 
+    ``nan_min_max``: keep XLA's NaN-propagating minimum and maximum. By default they are its
+    plain machine min / max (``--xla_cpu_enable_fast_min_max``), which XLA's CPU code emits
+    with one compare and blend per element fewer: identical results wherever no NaN occurs
+    (tested), 4% faster for a crosswalk DQN run (benchmarks/). A NaN reaching a ReLU may then
+    come out as 0, so the learner reports non-finite parameters itself (``params_finite``, a
+    warning from :func:`run`). An ``XLA_FLAGS`` setting of the flag is kept as it is.
+
     Only for the CPU backend: with accelerators, or when JAX is already running with another
     count, it changes nothing (a warning says so).
     """
@@ -178,6 +188,8 @@ def use_cpu_cores(
         os.environ["XLA_FLAGS"] = _with_disabled_pass(
             os.environ.get("XLA_FLAGS", ""), _TREE_REDUCTION_PASS
         )
+    if not nan_min_max and not started:
+        os.environ["XLA_FLAGS"] = _with_flag(os.environ.get("XLA_FLAGS", ""), _FAST_MIN_MAX)
     unroll_threefry_on_cpu()
     try:
         jax.config.update("jax_num_cpu_devices", count)
@@ -198,6 +210,7 @@ def use_cpu_cores(
 # XLA's CPU client sizes its thread pool from this variable (then NPROC, then the core count).
 _THREADS_ENV = "PJRT_NPROC"
 _TREE_REDUCTION_PASS = "tree_reduction_rewriter"
+_FAST_MIN_MAX = "--xla_cpu_enable_fast_min_max=true"
 
 
 def unroll_threefry_on_cpu() -> bool:
@@ -231,6 +244,15 @@ def _with_disabled_pass(flags: str, name: str) -> str:
                 parts[i] = f"{part},{name}" if passes != [""] else f"{part}{name}"
             return " ".join(parts)
     return " ".join([*parts, f"--xla_disable_hlo_passes={name}"])
+
+
+def _with_flag(flags: str, flag: str) -> str:
+    """``XLA_FLAGS`` with ``--name=value`` added, unless the user's flags set ``--name``."""
+    name = flag.split("=", 1)[0]
+    parts = flags.split()
+    if any(part.split("=", 1)[0] == name for part in parts):
+        return flags
+    return " ".join([*parts, flag])
 
 
 def cpu_threads() -> int:
@@ -397,6 +419,21 @@ def _tensorboard(log_dir: Path | None):
     return SummaryWriter(str(log_dir))
 
 
+def _warn_diverged(history: dict[str, list], warned: set[int], chunk: int) -> None:
+    """Warn once per run whose parameters stopped being finite (``params_finite`` = 0)."""
+    if "params_finite" not in history:
+        return
+    bad = [int(r) for r in np.flatnonzero(history["params_finite"][-1] == 0) if r not in warned]
+    if bad:
+        warned.update(bad)
+        warnings.warn(
+            f"run(s) {bad} have non-finite parameters after chunk {chunk}: training diverged "
+            "(a smaller learning rate?)",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+
+
 def run(
     trainer: Trainer,
     keys: jax.Array,
@@ -450,10 +487,12 @@ def run(
     writer = _tensorboard(Path(csv_path).with_suffix("") if csv_path else None)
     end = total if stop_after is None else min(total, stop_after)
     bar = tqdm(total=total, initial=start, desc=desc, unit="chunk", disable=not progress)
+    diverged: set[int] = set()
     for c in range(start, end):
         state, metrics = chunk(state, hparams)
         for k, v in metrics.items():
             history.setdefault(k, []).append(np.asarray(v)[:num_runs])
+        _warn_diverged(history, diverged, c + 1)
         if progress:
             bar.update(1)
             shown = {

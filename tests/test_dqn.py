@@ -330,6 +330,7 @@ def test_the_thread_setting_reaches_xla_before_it_starts():
         from dcjax import sweep
         assert sweep.use_cpu_cores(1, threads=1) == 1
         assert os.environ["PJRT_NPROC"] == "1"
+        assert "--xla_cpu_enable_fast_min_max=true" in os.environ["XLA_FLAGS"].split()
         import jax, jax.numpy as jnp
         assert float(jnp.arange(4.0).sum()) == 6.0
         # Long reductions stay one reduce (XLA would split them into a reduce-window tree).
@@ -351,6 +352,23 @@ def test_disabling_an_xla_pass_keeps_the_users_flags():
     )
     assert add("--xla_disable_hlo_passes=q --x=1", "p") == "--xla_disable_hlo_passes=q,p --x=1"
     assert add("--xla_disable_hlo_passes=p", "p") == "--xla_disable_hlo_passes=p"
+
+
+def test_an_xla_flag_is_added_unless_the_user_set_it():
+    add = sweep._with_flag
+    assert add("", "--a=true") == "--a=true"
+    assert add("--b=1", "--a=true") == "--b=1 --a=true"
+    assert add("--a=false --b=1", "--a=true") == "--a=false --b=1"
+    assert add("--ab=1", "--a=true") == "--ab=1 --a=true"
+
+
+def test_a_diverged_run_is_reported():
+    trainer = _small_trainer(total=4000, chunk=2000)
+    seeds, hp, _ = sweep.grid(dqn.HParams(), 1, lr=[1e-3, 1e30])
+    with pytest.warns(RuntimeWarning, match=r"run\(s\) \[1\] have non-finite parameters"):
+        res = sweep.run(trainer, sweep.run_keys(seeds), hp, progress=False)
+    np.testing.assert_array_equal(res.metrics["params_finite"][0], [1.0, 1.0])
+    assert res.metrics["params_finite"][1, -1] == 0.0
 
 
 def test_a_shorter_budget_in_a_longer_program_is_the_shorter_run():
