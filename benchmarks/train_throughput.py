@@ -3,8 +3,9 @@
 ``python -m benchmarks.train_throughput --out DIR`` writes ``DIR/train_throughput.json``:
 
 * the crosswalk DQN of the paper (10 pedestrians, k = 4: 88 inputs, 4 x 32 dueling, batch 32,
-  train_freq 4, prioritized replay of 400k) with 1 run, and with 5 runs in one program (both
-  sweep modes: ``map``, bit-identical per run, and ``vmap``);
+  train_freq 4, prioritized replay of 400k) with 1 run, and with 5 runs in both sweep modes
+  (``map``: every run its own program, the five executed concurrently, bit-identical per run;
+  ``vmap``: one vectorised program split over the devices);
 * the single-boat fisheries DQN (1 x 16);
 * in a second process, the setting for a single run: one device with one XLA thread
   (``DCJAX_CPU_DEVICES=1 DCJAX_CPU_THREADS=1``; see ``sweep.use_cpu_cores``).
@@ -40,30 +41,27 @@ from experiments.common import machine, positive_int, use_all_cores, write_json
 
 
 def _time_chunks(trainer, runs: int, mode: str, repeats: int) -> dict:
-    # As sweep.run: the runs padded to a multiple of the devices and split over them.
-    padded = sweep.padded_runs(runs)
-    keys = sweep.run_keys(list(range(padded)))
-    hp = sweep.stack([dqn.HParams(lr=1e-4, exploration_fraction=0.5, eps_end=0.01)] * padded)
-    init, mesh = sweep.program(trainer.init, padded, mode)
-    chunk, _ = sweep.program(trainer.chunk, padded, mode, donate=True)
-    hp = sweep.place(hp, mesh)
-    state = init(sweep.place(keys, mesh), hp)
+    # As sweep.run executes them (vmap: padded to a multiple of the devices, split over them).
+    ex = sweep.executor(trainer, runs, mode)
+    keys = ex.spread(sweep.run_keys(list(range(runs))))
+    hp = ex.spread(
+        sweep.stack([dqn.HParams(lr=1e-4, exploration_fraction=0.5, eps_end=0.01)] * runs)
+    )
+    state = ex.init(keys, hp)
     t0 = time.perf_counter()
-    state, m = chunk(state, hp)
-    jax.block_until_ready(m)
+    state, m = ex.chunk(state, hp)
     compile_s = time.perf_counter() - t0
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        state, m = chunk(state, hp)
-        jax.block_until_ready(m)
+        state, m = ex.chunk(state, hp)  # metrics on the host: the chunk has finished
         times.append(time.perf_counter() - t0)
     median = float(np.median(times))
     samples = trainer.config.eval_every * runs
     return {
         "runs": runs,
-        "devices": 1 if mesh is None else mesh.size,
-        "runs_executed": padded,
+        "devices": 1 if ex.mesh is None else ex.mesh.size,
+        "runs_executed": ex.padded,
         "mode": mode,
         "samples_per_chunk": samples,
         "median_chunk_s": median,

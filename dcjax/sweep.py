@@ -1,16 +1,19 @@
-"""Many training runs as one program: over seeds and hyperparameters, sharded over devices.
+"""Many training runs at once: over seeds and hyperparameters, across devices.
 
 Every run gets its own key (so its own initialisation, exploration and environment noise) and
 its own :class:`~dcjax.dqn.HParams` (learning rate, exploration schedule, the Q-model's own
-hyperparameters): anything that changes no shape. The leading "runs" axis is sharded over all
-local devices with ``jax.sharding`` (padded to a multiple of the device count), so the same
-code spreads a sweep over several GPUs (or several hosts after ``jax.distributed.initialize()``),
-or over the cores of a CPU made separate devices by :func:`use_cpu_cores`.
+hyperparameters): anything that changes no shape. Two ways to execute them (:class:`Executor`):
+``mode="map"`` runs every run's own single-run program, all concurrently, so a run gives
+bit-identical results alone or in any sweep; ``mode="vmap"`` vectorises the runs into one
+program whose leading "runs" axis is sharded over all local devices with ``jax.sharding``
+(padded to a multiple of the device count), so the same code spreads a sweep over several GPUs
+(or several hosts after ``jax.distributed.initialize()``), or over the cores of a CPU made
+separate devices by :func:`use_cpu_cores`.
 
 :func:`run` drives the chunks of the training scan from Python, for a progress bar, a CSV of
 the metrics after every chunk, and checkpoints from which an interrupted sweep resumes to the
-same result as an uninterrupted one. :func:`train` is the whole sweep as one jitted program.
-:func:`compile_ahead` compiles a later sweep's programs while the current one trains.
+same result as an uninterrupted one. :func:`train` is the whole of every run as one jitted
+program. :func:`compile_ahead` compiles a later sweep's programs while the current one trains.
 """
 
 from __future__ import annotations
@@ -280,25 +283,20 @@ def place(tree, mesh: Mesh | None):
 
 
 @functools.lru_cache(maxsize=64)
-def program(fn, num_runs: int, mode: str = "map", donate: bool = False):
-    """Jit ``fn`` (a function of per-run arguments) over a leading runs axis.
+def program(fn, num_runs: int, mode: str = "vmap", donate: bool = False):
+    """Jit ``fn`` (a function of per-run arguments) over a leading runs axis, vectorised.
 
-    ``mode="map"`` runs the runs of a device one after the other inside the program: each run
-    executes exactly the single-run computation, so its result is bit-identical alone or in
-    any sweep. ``mode="vmap"`` vectorises them (faster on wide hardware), but XLA's
-    vectorised kernels depend on the batch width, so results agree only up to float rounding
-    (measured: 1e-7 after one chunk, growing through training). With several devices the runs
-    axis is split across them (``shard_map``).
+    With several devices the runs axis is split across them (``shard_map``). XLA's
+    vectorised kernels depend on the batch width, so results agree with a run alone only up
+    to float rounding (measured: 1e-7 after one chunk, growing through training). The
+    ``map`` mode does not use this: see :func:`executor`.
 
     Cached: the same ``fn`` (e.g. one trainer's ``chunk``) is compiled once per shape, however
     many sweeps run it.
     """
-    if mode not in MODES:
-        raise ValueError(f"invalid mode={mode!r}: one of {MODES}")
-    if mode == "map":
-        per_device = lambda *args: jax.lax.map(lambda a: fn(*a), args)
-    else:
-        per_device = jax.vmap(fn)
+    if mode != "vmap":
+        raise ValueError(f"invalid mode={mode!r}: program() vectorises ('vmap')")
+    per_device = jax.vmap(fn)
     mesh = _mesh(num_runs)
     if mesh is not None:
         spec = PartitionSpec("runs")
@@ -306,6 +304,143 @@ def program(fn, num_runs: int, mode: str = "map", donate: bool = False):
             per_device, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False
         )
     return jax.jit(per_device, donate_argnums=0 if donate else ()), mesh
+
+
+@functools.lru_cache(maxsize=64)
+def _single(fn, donate: bool = False):
+    """``fn`` jitted for one run (a ``map`` sweep's program); cached like :func:`program`."""
+    return jax.jit(fn, donate_argnums=0 if donate else ())
+
+
+def _map_devices() -> list:
+    """Where a ``map`` sweep's runs execute, in turn: every local device; on the CPU the
+    first only (XLA's CPU devices share one thread pool, and each device would compile its
+    own copy of the programs)."""
+    devices = jax.local_devices()
+    return devices[:1] if devices[0].platform == "cpu" else devices
+
+
+def _host_stack(trees: list):
+    """Per-run trees -> one tree of host arrays with a leading runs axis (keys stay keys)."""
+
+    def stack(*xs):
+        if jnp.issubdtype(xs[0].dtype, jax.dtypes.prng_key):
+            data = np.stack([np.asarray(jax.device_get(jax.random.key_data(x))) for x in xs])
+            return jax.random.wrap_key_data(data, impl=jax.random.key_impl(xs[0]))
+        return np.stack([np.asarray(jax.device_get(x)) for x in xs])
+
+    return jax.tree.map(stack, *trees)
+
+
+def _on_every_run(fn, *per_run_args: list, compiled: bool = True) -> list:
+    """``fn`` on every run's arguments at once, one Python thread per run, each waiting for
+    its run's result (XLA releases the GIL while a program executes).
+
+    One thread dispatching them in turn executed them one after the other on XLA's CPU
+    client; from threads they share its thread pool. Unless ``compiled``, the first run goes
+    first, alone, so that the others find the program compiled.
+    """
+    runs = list(zip(*per_run_args, strict=True))
+    call = lambda args: jax.block_until_ready(fn(*args))
+    done = [] if compiled else [call(runs[0])]
+    rest = runs[len(done) :]
+    if len(rest) <= 1:
+        return done + [call(args) for args in rest]
+    with concurrent.futures.ThreadPoolExecutor(
+        max_workers=len(rest), thread_name_prefix="dcjax-run"
+    ) as pool:
+        return done + list(pool.map(call, rest))
+
+
+def _run(tree, i: int):
+    """Run ``i`` of a tree with a leading runs axis."""
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+class Executor:
+    """How a sweep's runs execute; :func:`run`, :func:`train` and the benchmarks use it.
+
+    * ``mode="map"``: every run is the single-run program, executed concurrently with the
+      others (one thread per run; on accelerators the runs take the devices in turn). A run's
+      result is bit-identical alone or in any sweep. Measured on 2 cores, five crosswalk DQN
+      runs: see the README (this replaced a ``lax.map`` over the runs inside one program,
+      which copied every run's 286 MB replay buffer in and out of the loop at every chunk).
+    * ``mode="vmap"``: the runs vectorised in one program, split over the devices
+      (:func:`program`); results depend on the vector width in the last bits.
+
+    ``spread`` puts a tree with a leading runs axis into the executor's form (a list of
+    per-run trees for ``map``, arrays split over the devices for ``vmap``), ``gather`` brings
+    it back to the host with the leading axis; ``init`` and ``chunk`` take spread arguments.
+    """
+
+    def __init__(self, trainer: Trainer, num_runs: int, mode: str = "map"):
+        if mode not in MODES:
+            raise ValueError(f"invalid mode={mode!r}: one of {MODES}")
+        if not isinstance(num_runs, int) or num_runs < 1:
+            raise ValueError(f"invalid num_runs={num_runs!r}: needs an int >= 1")
+        self.trainer, self.num_runs, self.mode = trainer, num_runs, mode
+        self._chunk_ran = False
+        if mode == "vmap":
+            self.padded = padded_runs(num_runs)
+            self._init, self.mesh = program(trainer.init, self.padded, "vmap")
+            self._chunk, _ = program(trainer.chunk, self.padded, "vmap", donate=True)
+        else:
+            self.padded, self.mesh = num_runs, None
+            self._init = _single(trainer.init)
+            self._chunk = _single(trainer.chunk, donate=True)
+
+    def spread(self, tree):
+        if self.mode == "vmap":
+            return _spread(tree, self.num_runs, self.padded, self.mesh)
+        devices = _map_devices()
+        return [
+            jax.device_put(_run(tree, i), devices[i % len(devices)]) for i in range(self.num_runs)
+        ]
+
+    def gather(self, tree):
+        if self.mode == "vmap":
+            return _gather(tree, self.num_runs, self.mesh)
+        return _host_stack(tree)
+
+    def init(self, keys, hparams):
+        if self.mode == "vmap":
+            return self._init(keys, hparams)
+        return _on_every_run(self._init, keys, hparams, compiled=False)
+
+    def chunk(self, state, hparams) -> tuple[Any, dict[str, np.ndarray]]:
+        """One chunk of every run; the metrics on the host, (runs,) each."""
+        if self.mode == "vmap":
+            state, metrics = self._chunk(state, hparams)
+            return state, {k: np.asarray(v)[: self.num_runs] for k, v in metrics.items()}
+        outs = _on_every_run(self._chunk, state, hparams, compiled=self._chunk_ran)
+        self._chunk_ran = True
+        metrics = _host_stack([m for _, m in outs])
+        return [s for s, _ in outs], metrics
+
+    def template(self, keys, hparams):
+        """The shapes of the real runs' state (leading runs axis), for a checkpoint restore."""
+        if self.mode == "vmap":
+            return _template(jax.eval_shape(self._init, keys, hparams), self.num_runs)
+        one = jax.eval_shape(self._init, keys[0], hparams[0])
+        return jax.tree.map(lambda x: jax.ShapeDtypeStruct((self.num_runs, *x.shape), x.dtype), one)
+
+    def compile(self, keys, hparams) -> None:
+        """Compile ``init`` and ``chunk`` for these (spread) arguments' shapes."""
+        if self.mode == "map":
+            keys, hparams = keys[0], hparams[0]
+        self._init.lower(keys, hparams).compile()
+        state = jax.eval_shape(self._init, keys, hparams)
+        if self.mesh is not None:  # the state as init returns it: split over the runs axis
+            shard = NamedSharding(self.mesh, PartitionSpec("runs"))
+            state = jax.tree.map(
+                lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=shard), state
+            )
+        self._chunk.lower(state, hparams).compile()
+
+
+def executor(trainer: Trainer, num_runs: int, mode: str = "map") -> Executor:
+    """The :class:`Executor` of ``num_runs`` runs of ``trainer`` in ``mode``."""
+    return Executor(trainer, num_runs, mode)
 
 
 # One worker: compiles already use both cores of a small machine, so two at once gain nothing
@@ -326,26 +461,8 @@ def compile_ahead(
     Call ``.result()`` on the returned future before that ``run`` (a run started earlier
     compiles the programs again); it re-raises any error of the compilation.
     """
-    if mode not in MODES:
-        raise ValueError(f"invalid mode={mode!r}: one of {MODES}")
-    num_runs = keys.shape[0]
-    padded = padded_runs(num_runs)
-
-    def work():
-        init, mesh = program(trainer.init, padded, mode)
-        chunk, _ = program(trainer.chunk, padded, mode, donate=True)
-        keys_p = _spread(keys, num_runs, padded, mesh)
-        hp = _spread(hparams, num_runs, padded, mesh)
-        init.lower(keys_p, hp).compile()
-        state = jax.eval_shape(init, keys_p, hp)
-        if mesh is not None:  # the state as init returns it: split over the runs axis
-            shard = NamedSharding(mesh, PartitionSpec("runs"))
-            state = jax.tree.map(
-                lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=shard), state
-            )
-        chunk.lower(state, hp).compile()
-
-    return _AHEAD.submit(work)
+    ex = Executor(trainer, keys.shape[0], mode)
+    return _AHEAD.submit(lambda: ex.compile(ex.spread(keys), ex.spread(hparams)))
 
 
 @dataclasses.dataclass
@@ -371,12 +488,21 @@ class SweepResult:
 def train(
     trainer: Trainer, keys: jax.Array, hparams: HParams, mode: str = "map"
 ) -> tuple[Any, dict]:
-    """The whole sweep in one jitted program (no progress, no checkpoints)."""
+    """The whole sweep, each run one jitted program (no progress, no checkpoints)."""
+    if mode not in MODES:
+        raise ValueError(f"invalid mode={mode!r}: one of {MODES}")
     num_runs = keys.shape[0]
-    padded = padded_runs(num_runs)
-    fn, mesh = program(trainer.train, padded, mode)
-    args = (_spread(x, num_runs, padded, mesh) for x in (keys, hparams))
-    state, metrics = _gather(fn(*args), num_runs, mesh)
+    if mode == "map":
+        ex = Executor(trainer, num_runs, mode)
+        outs = _on_every_run(
+            _single(trainer.train), ex.spread(keys), ex.spread(hparams), compiled=False
+        )
+        state, metrics = _host_stack(outs)
+    else:
+        padded = padded_runs(num_runs)
+        fn, mesh = program(trainer.train, padded, mode)
+        args = (_spread(x, num_runs, padded, mesh) for x in (keys, hparams))
+        state, metrics = _gather(fn(*args), num_runs, mesh)
     return state, {k: np.asarray(v) for k, v in metrics.items()}
 
 
@@ -461,12 +587,9 @@ def run(
     if len(settings) != num_runs:
         raise ValueError(f"{len(settings)} settings for {num_runs} runs")
     hparams.check()
-    padded = padded_runs(num_runs)
-    init, mesh = program(trainer.init, padded, mode)
-    # Donating the state lets XLA update the replay buffers in place between chunks.
-    chunk, _ = program(trainer.chunk, padded, mode, donate=True)
-    keys = _spread(keys, num_runs, padded, mesh)
-    hparams = _spread(hparams, num_runs, padded, mesh)
+    # The chunk program donates the state: XLA updates the replay buffers in place.
+    ex = Executor(trainer, num_runs, mode)
+    keys, hparams = ex.spread(keys), ex.spread(hparams)
     total = trainer.config.num_chunks if num_chunks is None else num_chunks
     if not isinstance(total, int) or total < 1:
         raise ValueError(f"invalid num_chunks={num_chunks!r}: needs an int >= 1")
@@ -476,22 +599,21 @@ def run(
     start = 0
     if checkpoint_path is not None and Path(checkpoint_path).exists():
         # Checkpoints hold the real runs only, so a sweep resumes on any number of devices.
-        template = _template(jax.eval_shape(init, keys, hparams), num_runs)
-        state, meta = checkpoint.restore(checkpoint_path, template)
+        state, meta = checkpoint.restore(checkpoint_path, ex.template(keys, hparams))
         start = int(meta["chunk"])
         history = {k: [np.asarray(c) for c in v] for k, v in meta["metrics"].items()}
-        state = _spread(state, num_runs, padded, mesh)
+        state = ex.spread(state)
     else:
-        state = init(keys, hparams)
+        state = ex.init(keys, hparams)
     resumed = start
     writer = _tensorboard(Path(csv_path).with_suffix("") if csv_path else None)
     end = total if stop_after is None else min(total, stop_after)
     bar = tqdm(total=total, initial=start, desc=desc, unit="chunk", disable=not progress)
     diverged: set[int] = set()
     for c in range(start, end):
-        state, metrics = chunk(state, hparams)
+        state, metrics = ex.chunk(state, hparams)
         for k, v in metrics.items():
-            history.setdefault(k, []).append(np.asarray(v)[:num_runs])
+            history.setdefault(k, []).append(v)
         _warn_diverged(history, diverged, c + 1)
         if progress:
             bar.update(1)
@@ -508,7 +630,7 @@ def run(
         if checkpoint_path is not None and ((c + 1) % checkpoint_every == 0 or c + 1 == end):
             checkpoint.save(
                 checkpoint_path,
-                _gather(state, num_runs, mesh),
+                ex.gather(state),
                 {
                     "chunk": c + 1,
                     "metrics": {k: [v.tolist() for v in vs] for k, vs in history.items()},
@@ -517,7 +639,7 @@ def run(
     bar.close()
     stacked = _stack(history)
     return SweepResult(
-        state=_gather(state, num_runs, mesh),
+        state=ex.gather(state),
         metrics=stacked,
         wall_time_s=time.perf_counter() - t0,
         resumed_from_chunk=resumed,
