@@ -34,7 +34,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import Mesh, NamedSharding, PartitionSpec, SingleDeviceSharding
 from tqdm.auto import tqdm
 
 from dcjax import checkpoint
@@ -393,6 +393,8 @@ class Executor:
         if self.mode == "vmap":
             return _spread(tree, self.num_runs, self.padded, self.mesh)
         devices = _map_devices()
+        if len(devices) == 1:  # uncommitted, as the vmap path on one device
+            return [jax.device_put(_run(tree, i)) for i in range(self.num_runs)]
         return [
             jax.device_put(_run(tree, i), devices[i % len(devices)]) for i in range(self.num_runs)
         ]
@@ -426,12 +428,16 @@ class Executor:
 
     def compile(self, keys, hparams) -> None:
         """Compile ``init`` and ``chunk`` for these (spread) arguments' shapes."""
+        shard = None  # where init puts the state: split over the runs axis, or on a device
         if self.mode == "map":
-            keys, hparams = keys[0], hparams[0]
+            keys, hparams = keys[0], hparams[0]  # the first run's (its device's) programs
+            devices = _map_devices()
+            shard = SingleDeviceSharding(devices[0]) if len(devices) > 1 else None
+        elif self.mesh is not None:
+            shard = NamedSharding(self.mesh, PartitionSpec("runs"))
         self._init.lower(keys, hparams).compile()
         state = jax.eval_shape(self._init, keys, hparams)
-        if self.mesh is not None:  # the state as init returns it: split over the runs axis
-            shard = NamedSharding(self.mesh, PartitionSpec("runs"))
+        if shard is not None:
             state = jax.tree.map(
                 lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=shard), state
             )

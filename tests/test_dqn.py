@@ -199,14 +199,15 @@ def test_chunked_run_equals_one_program_and_resumes_identically(tmp_path):
     assert len(lines) == 1 + 2 * 3 and lines[0].startswith("run,seed,chunk,")
 
 
-def test_compile_ahead_compiles_what_run_then_uses(caplog):
+@pytest.mark.parametrize("mode", sweep.MODES)
+def test_compile_ahead_compiles_what_run_then_uses(caplog, mode):
     trainer = _small_trainer(total=4000, chunk=2000)
     seeds, hp, settings = sweep.grid(dqn.HParams(lr=1e-3), 2)
     keys = sweep.run_keys(seeds)
     placeholder = sweep.stack([dqn.HParams(lr=0.5)] * 2)  # only the shapes matter
-    sweep.compile_ahead(trainer, keys, placeholder, mode="vmap").result()
+    sweep.compile_ahead(trainer, keys, placeholder, mode=mode).result()
     with jax.log_compiles(), caplog.at_level(logging.WARNING):
-        res = sweep.run(trainer, keys, hp, settings=settings, progress=False, mode="vmap")
+        res = sweep.run(trainer, keys, hp, settings=settings, progress=False, mode=mode)
     compiled = [r.getMessage() for r in caplog.records if "XLA compilation" in r.getMessage()]
     assert not [m for m in compiled if "jit(chunk)" in m or "jit(init)" in m], compiled
     assert res.metrics["eval_score"].shape == (2, 2)
