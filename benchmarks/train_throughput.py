@@ -13,7 +13,8 @@
 Where the time goes, for one crosswalk run: the environment alone with random actions, and the
 cost of one gradient update (replay sampling and priority updates included) from the
 difference with a run making one update per vector step instead of four. Timings are medians
-of ``--repeats`` chunks after compilation.
+of ``--repeats`` chunks after compilation; the settings of a task take turns chunk by chunk
+(the 2-core machine's speed drifts by tens of percent over minutes).
 """
 
 from __future__ import annotations
@@ -40,35 +41,55 @@ from envs_jax.wrappers import KMarkov
 from experiments.common import machine, positive_int, use_all_cores, write_json
 
 
-def _time_chunks(trainer, runs: int, mode: str, repeats: int) -> dict:
-    # As sweep.run executes them (vmap: padded to a multiple of the devices, split over them).
-    ex = sweep.executor(trainer, runs, mode)
-    keys = ex.spread(sweep.run_keys(list(range(runs))))
-    hp = ex.spread(
-        sweep.stack([dqn.HParams(lr=1e-4, exploration_fraction=0.5, eps_end=0.01)] * runs)
-    )
-    state = ex.init(keys, hp)
-    t0 = time.perf_counter()
-    state, m = ex.chunk(state, hp)
-    compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
+def _time_settings(trainer, settings, repeats: int) -> list[dict]:
+    """Chunk timings of every (runs, mode) in ``settings``, as sweep.run executes them (vmap:
+    padded to a multiple of the devices, split over them). The settings' chunks take turns,
+    so that their ratios hold while the machine's speed drifts. A setting may name its own
+    trainer: (runs, mode, trainer)."""
+    hp1 = dqn.HParams(lr=1e-4, exploration_fraction=0.5, eps_end=0.01)
+    cases = []
+    for runs, mode, *own in settings:
+        trainer_i = own[0] if own else trainer
+        ex = sweep.executor(trainer_i, runs, mode)
+        keys = ex.spread(sweep.run_keys(list(range(runs))))
+        hp = ex.spread(sweep.stack([hp1] * runs))
+        state = ex.init(keys, hp)
         t0 = time.perf_counter()
-        state, m = ex.chunk(state, hp)  # metrics on the host: the chunk has finished
-        times.append(time.perf_counter() - t0)
-    median = float(np.median(times))
-    samples = trainer.config.eval_every * runs
-    return {
-        "runs": runs,
-        "devices": 1 if ex.mesh is None else ex.mesh.size,
-        "runs_executed": ex.padded,
-        "mode": mode,
-        "samples_per_chunk": samples,
-        "median_chunk_s": median,
-        "samples_per_s": samples / median,
-        "first_chunk_s (compile + run)": compile_s,
-        "updates_per_chunk_per_run": int(np.asarray(m["updates"]).reshape(-1)[0]),
-    }
+        state, m = ex.chunk(state, hp)
+        cases.append(
+            {
+                "ex": ex,
+                "hp": hp,
+                "state": state,
+                "m": m,
+                "times": [],
+                "compile_s": time.perf_counter() - t0,
+            }
+        )
+    for _ in range(repeats):
+        for case in cases:
+            t0 = time.perf_counter()
+            case["state"], case["m"] = case["ex"].chunk(case["state"], case["hp"])
+            case["times"].append(time.perf_counter() - t0)  # metrics on the host: done
+    rows = []
+    for (runs, mode, *_), case in zip(settings, cases, strict=True):
+        ex, median = case["ex"], float(np.median(case["times"]))
+        samples = ex.trainer.config.eval_every * runs
+        rows.append(
+            {
+                "runs": runs,
+                "devices": 1 if ex.mesh is None else ex.mesh.size,
+                "runs_executed": ex.padded,
+                "mode": mode,
+                "samples_per_chunk": samples,
+                "median_chunk_s": median,
+                "samples_per_s": samples / median,
+                "chunk_s": case["times"],
+                "first_chunk_s (compile + run)": case["compile_s"],
+                "updates_per_chunk_per_run": int(np.asarray(case["m"]["updates"]).reshape(-1)[0]),
+            }
+        )
+    return rows
 
 
 def crosswalk_trainer(num_envs: int, chunk: int, eval_episodes: int, train_freq: int = 4):
@@ -94,16 +115,12 @@ def env_only(num_envs: int, steps: int, repeats: int) -> float:
 
 
 def _rows(task: str, trainer, n: int, repeats: int, settings) -> list[dict]:
-    """One row per (runs, mode) in ``settings``, printed as it is measured."""
+    """One row per (runs, mode) in ``settings`` (timed in turns), printed."""
     rows = []
-    for runs, mode in settings:
-        row = {
-            "task": task,
-            "num_envs": n,
-            "xla_cpu_threads": sweep.cpu_threads(),
-            **_time_chunks(trainer, runs, mode, repeats),
-        }
+    for timing in _time_settings(trainer, settings, repeats):
+        row = {"task": task, "num_envs": n, "xla_cpu_threads": sweep.cpu_threads(), **timing}
         rows.append(row)
+        runs, mode = row["runs"], row["mode"]
         print(
             f"{task}, {runs} run(s), {mode}, {row['devices']} device(s), "
             f"{row['xla_cpu_threads']} thread(s): {row['samples_per_s']:,.0f} samples/s",
@@ -150,7 +167,7 @@ def main(argv=None) -> None:
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--num-envs", type=positive_int, default=16)
     parser.add_argument("--chunk", type=positive_int, default=20_000, help="samples per chunk")
-    parser.add_argument("--repeats", type=positive_int, default=3)
+    parser.add_argument("--repeats", type=positive_int, default=5)
     parser.add_argument(
         "--skip-one-thread", action="store_true", help="omit the one-device, one-thread rows"
     )
@@ -171,9 +188,11 @@ def main(argv=None) -> None:
     # run with one update per vector step (train_freq = num_envs) gives the cost of an update
     # by difference, and the environment is timed alone.
     steps = chunk // n
-    few = _time_chunks(crosswalk_trainer(n, chunk, 10, train_freq=n), 1, "map", args.repeats)
-    total = rows[0]["median_chunk_s"] / steps
-    one_update = few["median_chunk_s"] / steps
+    full = crosswalk_trainer(n, chunk, 10)
+    few = crosswalk_trainer(n, chunk, 10, train_freq=n)
+    pair = _time_settings(None, [(1, "map", full), (1, "map", few)], args.repeats)
+    total = pair[0]["median_chunk_s"] / steps
+    one_update = pair[1]["median_chunk_s"] / steps
     updates = max(1, n // 4)
     per_update = (total - one_update) / (updates - 1) if updates > 1 else float("nan")
     env_s = env_only(n, steps, args.repeats)
