@@ -3,7 +3,8 @@
 ``python -m benchmarks.env_throughput --env fisheries|crosswalk --out DIR`` writes
 ``DIR/env_throughput_<env>.json``: for 1, 64, 1024 and 4096 parallel environments, uniformly
 random actions, auto-reset, the median of several timed runs of one jitted ``lax.scan``; beside
-it, in the same run, a plain NumPy one-environment-at-a-time loop of the same model. The
+it, in the same run, a plain NumPy one-environment-at-a-time loop of the same model (timed
+before and after the JAX rows; ratios against the faster). The
 environments are split over the CPU cores, one JAX device each (``DCJAX_CPU_DEVICES=1`` for
 one device); each row records its device count.
 
@@ -212,8 +213,11 @@ def main(argv=None) -> None:
     if unknown:
         parser.error(f"unknown variants {unknown} for {args.env}: one of {list(spec['variants'])}")
 
-    numpy_row = spec["numpy"](args.numpy_steps)
-    print(f"numpy loop: {numpy_row['steps_per_s']:,.0f} steps/s")
+    # The NumPy loop runs before and after the JAX rows; the ratios use the faster of its two
+    # measurements (the 2-core machine's speed drifts: one run measured the loop at 35k steps/s
+    # and others at 52-57k), so they err low rather than high.
+    numpy_rows = [spec["numpy"](args.numpy_steps)]
+    print(f"numpy loop: {numpy_rows[0]['steps_per_s']:,.0f} steps/s")
     env = spec["env"]()
     rows = []
     for variant in variants:
@@ -223,16 +227,27 @@ def main(argv=None) -> None:
             steps = int(np.clip(400_000 // num_envs, 20, 2000))
             row = jax_throughput(env, params, num_envs, steps, args.repeats)
             row["variant"] = variant
-            row["speedup_vs_numpy"] = row["steps_per_s"] / numpy_row["steps_per_s"]
             rows.append(row)
-            print(
-                f"{variant:>6}, {num_envs:>5} envs: {row['steps_per_s']:>12,.0f} steps/s "
-                f"({row['speedup_vs_numpy']:.1f}x numpy)"
-            )
+            print(f"{variant:>6}, {num_envs:>5} envs: {row['steps_per_s']:>12,.0f} steps/s")
+    numpy_rows.append(spec["numpy"](args.numpy_steps))
+    print(f"numpy loop again: {numpy_rows[1]['steps_per_s']:,.0f} steps/s")
+    numpy_row = max(numpy_rows, key=lambda r: r["steps_per_s"])
+    for row in rows:
+        row["speedup_vs_numpy"] = row["steps_per_s"] / numpy_row["steps_per_s"]
+        print(
+            f"{row['variant']:>6}, {row['num_envs']:>5} envs: "
+            f"{row['speedup_vs_numpy']:.1f}x the faster numpy loop"
+        )
     out = args.out / f"env_throughput_{args.env}.json"
     write_json(
         out,
-        {"env": spec["description"], "jax": rows, "numpy_loop": numpy_row, "machine": machine()},
+        {
+            "env": spec["description"],
+            "jax": rows,
+            "numpy_loop": numpy_row,
+            "numpy_loop_runs": numpy_rows,
+            "machine": machine(),
+        },
     )
     print(f"wrote {out}")
 
