@@ -243,44 +243,11 @@ def _rejection_driver(
     return jax.lax.while_loop(lambda value: jnp.any(value < 0), round_body, value)
 
 
-_PREFIX_BLOCK = 16
-
-
-def _count_prefix(mask: jax.Array) -> jax.Array:
-    """``jnp.cumsum(mask.astype(int32))`` for a 1-D boolean ``mask``, exactly.
-
-    In blocks of 16 lanes: the running counts within every block are one small matrix
-    product with an upper triangle of ones, then the same over the block totals. XLA's CPU
-    cumsum is a reduce-window adding 16 terms per lane (measured on 20480 lanes: 56 us against
-    21 us; the 10-boat fisheries step 2% faster). Counts below 2^24 are exact in float32
-    (``HIGHEST``: no reduced-precision passes on accelerators).
-    """
-    n = mask.shape[0]
-    if n <= _PREFIX_BLOCK:
-        return jnp.cumsum(mask.astype(jnp.int32))
-    return _block_prefix(mask.astype(jnp.float32)).astype(jnp.int32)
-
-
-def _block_prefix(x: jax.Array) -> jax.Array:
-    """Inclusive prefix sums of a 1-D float32 ``x`` of small integers (see _count_prefix)."""
-    n, b = x.shape[0], _PREFIX_BLOCK
-    rows = -(-n // b)
-    blocks = jnp.pad(x, (0, rows * b - n)).reshape(rows, b)
-    upper = jnp.triu(jnp.ones((b, b), jnp.float32))
-    within = jnp.dot(blocks, upper, precision=jax.lax.Precision.HIGHEST)
-    totals = within[:, -1]
-    if rows <= b:
-        before = jnp.cumsum(totals) - totals
-    else:
-        before = _block_prefix(totals) - totals
-    return (within + before[:, None]).reshape(-1)[:n]
-
-
 def _compact(mask: jax.Array, size: int) -> tuple[jax.Array, jax.Array]:
     """The indices of the first ``size`` true lanes of ``mask``, in order, padded with 0, and
     which of the ``size`` slots hold one. ``jnp.nonzero(mask, size=size)`` computes the same
     with two prefix sums and a scatter-add; here one prefix sum places each lane's index."""
-    slot = _count_prefix(mask) - 1
+    slot = jnp.cumsum(mask.astype(jnp.int32)) - 1
     target = jnp.where(mask & (slot < size), slot, size)  # slot ``size`` is dropped
     lanes = jnp.arange(mask.shape[0], dtype=jnp.int32)
     idx = jnp.zeros(size, jnp.int32).at[target].set(lanes, mode="drop")

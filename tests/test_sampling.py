@@ -186,18 +186,6 @@ def test_compact_matches_nonzero(size):
     assert (np.asarray(idx)[count:] == 0).all()
 
 
-def test_count_prefix_is_the_cumulative_count():
-    # Sizes around the block (16) and the recursion (256, 4096) boundaries, densities 0 to 1.
-    rng = np.random.default_rng(0)
-    count = jax.jit(sampling._count_prefix)
-    for n in [1, 15, 16, 17, 255, 256, 257, 4096, 4097, 20480, 70001]:
-        for p in [0.0, 0.03, 0.5, 1.0]:
-            mask = rng.random(n) < p
-            out = count(jnp.asarray(mask))
-            assert out.dtype == jnp.int32
-            np.testing.assert_array_equal(np.asarray(out), np.cumsum(mask), err_msg=f"{n} {p}")
-
-
 @pytest.mark.parametrize("n", [1, 2, 3, 4, 7, 10, 1000, 65535])
 def test_uniform_int_is_the_top_bits_of_word_times_n(n):
     key = jax.random.key(n)
