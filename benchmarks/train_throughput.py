@@ -41,16 +41,14 @@ from envs_jax.wrappers import KMarkov
 from experiments.common import machine, positive_int, use_all_cores, write_json
 
 
-def _time_settings(trainer, settings, repeats: int) -> list[dict]:
-    """Chunk timings of every (runs, mode) in ``settings``, as sweep.run executes them (vmap:
-    padded to a multiple of the devices, split over them). The settings' chunks take turns,
-    so that their ratios hold while the machine's speed drifts. A setting may name its own
-    trainer: (runs, mode, trainer)."""
+def _time_settings(settings, repeats: int) -> list[dict]:
+    """Chunk timings of every (trainer, runs, mode) in ``settings``, as sweep.run executes
+    them (vmap: padded to a multiple of the devices, split over them). The settings' chunks
+    take turns, so that their ratios hold while the machine's speed drifts."""
     hp1 = dqn.HParams(lr=1e-4, exploration_fraction=0.5, eps_end=0.01)
     cases = []
-    for runs, mode, *own in settings:
-        trainer_i = own[0] if own else trainer
-        ex = sweep.executor(trainer_i, runs, mode)
+    for trainer, runs, mode in settings:
+        ex = sweep.Executor(trainer, runs, mode)
         keys = ex.spread(sweep.run_keys(list(range(runs))))
         hp = ex.spread(sweep.stack([hp1] * runs))
         state = ex.init(keys, hp)
@@ -72,9 +70,9 @@ def _time_settings(trainer, settings, repeats: int) -> list[dict]:
             case["state"], case["m"] = case["ex"].chunk(case["state"], case["hp"])
             case["times"].append(time.perf_counter() - t0)  # metrics on the host: done
     rows = []
-    for (runs, mode, *_), case in zip(settings, cases, strict=True):
+    for (trainer, runs, mode), case in zip(settings, cases, strict=True):
         ex, median = case["ex"], float(np.median(case["times"]))
-        samples = ex.trainer.config.eval_every * runs
+        samples = trainer.config.eval_every * runs
         rows.append(
             {
                 "runs": runs,
@@ -117,7 +115,7 @@ def env_only(num_envs: int, steps: int, repeats: int) -> float:
 def _rows(task: str, trainer, n: int, repeats: int, settings) -> list[dict]:
     """One row per (runs, mode) in ``settings`` (timed in turns), printed."""
     rows = []
-    for timing in _time_settings(trainer, settings, repeats):
+    for timing in _time_settings([(trainer, runs, mode) for runs, mode in settings], repeats):
         row = {"task": task, "num_envs": n, "xla_cpu_threads": sweep.cpu_threads(), **timing}
         rows.append(row)
         runs, mode = row["runs"], row["mode"]
@@ -190,7 +188,7 @@ def main(argv=None) -> None:
     steps = chunk // n
     full = crosswalk_trainer(n, chunk, 10)
     few = crosswalk_trainer(n, chunk, 10, train_freq=n)
-    pair = _time_settings(None, [(1, "map", full), (1, "map", few)], args.repeats)
+    pair = _time_settings([(full, 1, "map"), (few, 1, "map")], args.repeats)
     total = pair[0]["median_chunk_s"] / steps
     one_update = pair[1]["median_chunk_s"] / steps
     updates = max(1, n // 4)

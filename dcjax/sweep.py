@@ -122,6 +122,15 @@ def _template(tree, num_runs: int):
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct((num_runs, *x.shape[1:]), x.dtype), tree)
 
 
+def _on_host(combine, *xs):
+    """``combine`` (a function of a list of NumPy arrays) of the arrays ``xs`` fetched to the
+    host; PRNG key arrays go through their key data and come back as key arrays."""
+    if jnp.issubdtype(xs[0].dtype, jax.dtypes.prng_key):
+        data = combine([np.asarray(jax.device_get(jax.random.key_data(x))) for x in xs])
+        return jax.random.wrap_key_data(data, impl=jax.random.key_impl(xs[0]))
+    return combine([np.asarray(jax.device_get(x)) for x in xs])
+
+
 def _gather(tree, num_runs: int, mesh: Mesh | None):
     """The real runs of a sweep's output; from several devices, on the host (NumPy arrays,
     PRNG keys as key arrays).
@@ -132,14 +141,7 @@ def _gather(tree, num_runs: int, mesh: Mesh | None):
     """
     if mesh is None:
         return tree
-
-    def host(x):
-        if jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
-            data = np.asarray(jax.device_get(jax.random.key_data(x)))[:num_runs]
-            return jax.random.wrap_key_data(data, impl=jax.random.key_impl(x))
-        return np.asarray(jax.device_get(x))[:num_runs]
-
-    return jax.tree.map(host, tree)
+    return jax.tree.map(lambda x: _on_host(lambda a: a[0][:num_runs], x), tree)
 
 
 def use_cpu_cores(
@@ -283,19 +285,17 @@ def place(tree, mesh: Mesh | None):
 
 
 @functools.lru_cache(maxsize=64)
-def program(fn, num_runs: int, mode: str = "vmap", donate: bool = False):
+def program(fn, num_runs: int, donate: bool = False):
     """Jit ``fn`` (a function of per-run arguments) over a leading runs axis, vectorised.
 
     With several devices the runs axis is split across them (``shard_map``). XLA's
     vectorised kernels depend on the batch width, so results agree with a run alone only up
     to float rounding (measured: 1e-7 after one chunk, growing through training). The
-    ``map`` mode does not use this: see :func:`executor`.
+    ``map`` mode does not use this: see :class:`Executor`.
 
     Cached: the same ``fn`` (e.g. one trainer's ``chunk``) is compiled once per shape, however
     many sweeps run it.
     """
-    if mode != "vmap":
-        raise ValueError(f"invalid mode={mode!r}: program() vectorises ('vmap')")
     per_device = jax.vmap(fn)
     mesh = _mesh(num_runs)
     if mesh is not None:
@@ -312,24 +312,20 @@ def _single(fn, donate: bool = False):
     return jax.jit(fn, donate_argnums=0 if donate else ())
 
 
-def _map_devices() -> list:
-    """Where a ``map`` sweep's runs execute, in turn: every local device; on the CPU the
-    first only (XLA's CPU devices share one thread pool, and each device would compile its
-    own copy of the programs)."""
+def _map_device(i: int):
+    """Where run ``i`` of a ``map`` sweep executes: the local devices in turn; None (JAX's
+    default device, uncommitted, as the vmap path on one device) where there is one only,
+    and on the CPU (XLA's CPU devices share one thread pool, and each device would compile
+    its own copy of the programs)."""
     devices = jax.local_devices()
-    return devices[:1] if devices[0].platform == "cpu" else devices
+    if len(devices) == 1 or devices[0].platform == "cpu":
+        return None
+    return devices[i % len(devices)]
 
 
 def _host_stack(trees: list):
     """Per-run trees -> one tree of host arrays with a leading runs axis (keys stay keys)."""
-
-    def stack(*xs):
-        if jnp.issubdtype(xs[0].dtype, jax.dtypes.prng_key):
-            data = np.stack([np.asarray(jax.device_get(jax.random.key_data(x))) for x in xs])
-            return jax.random.wrap_key_data(data, impl=jax.random.key_impl(xs[0]))
-        return np.stack([np.asarray(jax.device_get(x)) for x in xs])
-
-    return jax.tree.map(stack, *trees)
+    return jax.tree.map(lambda *xs: _on_host(np.stack, *xs), *trees)
 
 
 def _on_every_run(fn, *per_run_args: list, compiled: bool = True) -> list:
@@ -382,8 +378,8 @@ class Executor:
         self._chunk_ran = False
         if mode == "vmap":
             self.padded = padded_runs(num_runs)
-            self._init, self.mesh = program(trainer.init, self.padded, "vmap")
-            self._chunk, _ = program(trainer.chunk, self.padded, "vmap", donate=True)
+            self._init, self.mesh = program(trainer.init, self.padded)
+            self._chunk, _ = program(trainer.chunk, self.padded, donate=True)
         else:
             self.padded, self.mesh = num_runs, None
             self._init = _single(trainer.init)
@@ -392,12 +388,7 @@ class Executor:
     def spread(self, tree):
         if self.mode == "vmap":
             return _spread(tree, self.num_runs, self.padded, self.mesh)
-        devices = _map_devices()
-        if len(devices) == 1:  # uncommitted, as the vmap path on one device
-            return [jax.device_put(_run(tree, i)) for i in range(self.num_runs)]
-        return [
-            jax.device_put(_run(tree, i), devices[i % len(devices)]) for i in range(self.num_runs)
-        ]
+        return [jax.device_put(_run(tree, i), _map_device(i)) for i in range(self.num_runs)]
 
     def gather(self, tree):
         if self.mode == "vmap":
@@ -419,6 +410,15 @@ class Executor:
         metrics = _host_stack([m for _, m in outs])
         return [s for s, _ in outs], metrics
 
+    def train(self, keys, hparams):
+        """Every run's whole training (``trainer.train``) from spread arguments, gathered."""
+        if self.mode == "vmap":
+            fn, _ = program(self.trainer.train, self.padded)
+            return self.gather(fn(keys, hparams))
+        return _host_stack(
+            _on_every_run(_single(self.trainer.train), keys, hparams, compiled=False)
+        )
+
     def template(self, keys, hparams):
         """The shapes of the real runs' state (leading runs axis), for a checkpoint restore."""
         if self.mode == "vmap":
@@ -431,8 +431,8 @@ class Executor:
         shard = None  # where init puts the state: split over the runs axis, or on a device
         if self.mode == "map":
             keys, hparams = keys[0], hparams[0]  # the first run's (its device's) programs
-            devices = _map_devices()
-            shard = SingleDeviceSharding(devices[0]) if len(devices) > 1 else None
+            device = _map_device(0)
+            shard = None if device is None else SingleDeviceSharding(device)
         elif self.mesh is not None:
             shard = NamedSharding(self.mesh, PartitionSpec("runs"))
         self._init.lower(keys, hparams).compile()
@@ -442,11 +442,6 @@ class Executor:
                 lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=shard), state
             )
         self._chunk.lower(state, hparams).compile()
-
-
-def executor(trainer: Trainer, num_runs: int, mode: str = "map") -> Executor:
-    """The :class:`Executor` of ``num_runs`` runs of ``trainer`` in ``mode``."""
-    return Executor(trainer, num_runs, mode)
 
 
 # One worker: compiles already use both cores of a small machine, so two at once gain nothing
@@ -495,20 +490,8 @@ def train(
     trainer: Trainer, keys: jax.Array, hparams: HParams, mode: str = "map"
 ) -> tuple[Any, dict]:
     """The whole sweep, each run one jitted program (no progress, no checkpoints)."""
-    if mode not in MODES:
-        raise ValueError(f"invalid mode={mode!r}: one of {MODES}")
-    num_runs = keys.shape[0]
-    if mode == "map":
-        ex = Executor(trainer, num_runs, mode)
-        outs = _on_every_run(
-            _single(trainer.train), ex.spread(keys), ex.spread(hparams), compiled=False
-        )
-        state, metrics = _host_stack(outs)
-    else:
-        padded = padded_runs(num_runs)
-        fn, mesh = program(trainer.train, padded, mode)
-        args = (_spread(x, num_runs, padded, mesh) for x in (keys, hparams))
-        state, metrics = _gather(fn(*args), num_runs, mesh)
+    ex = Executor(trainer, keys.shape[0], mode)
+    state, metrics = ex.train(ex.spread(keys), ex.spread(hparams))
     return state, {k: np.asarray(v) for k, v in metrics.items()}
 
 

@@ -387,8 +387,8 @@ def test_a_shorter_budget_in_a_longer_program_is_the_shorter_run():
     np.testing.assert_array_equal(part.metrics["eval_score"], short.metrics["eval_score"])
     # The compiled chunk is shared: the same trainer's program is not built again.
     for mode in sweep.MODES:
-        ex = sweep.executor(long_trainer, 2, mode)
-        assert ex._chunk is sweep.executor(long_trainer, 2, mode)._chunk
+        ex = sweep.Executor(long_trainer, 2, mode)
+        assert ex._chunk is sweep.Executor(long_trainer, 2, mode)._chunk
     with pytest.raises(ValueError, match="num_chunks"):
         sweep.run(long_trainer, keys, hp_b, progress=False, num_chunks=0)
     with pytest.raises(ValueError, match="schedule_samples"):
