@@ -149,6 +149,7 @@ def use_cpu_cores(
     threads: int | None = None,
     tree_reductions: bool = False,
     nan_min_max: bool = False,
+    ynn_reductions: bool = False,
 ) -> int:
     """Make ``count`` CPU cores (default: all) separate JAX devices, so that sweeps spread
     their runs over them (measured on 2 cores: 5 crosswalk runs vmapped, 40.7k samples/s on one
@@ -178,6 +179,14 @@ def use_cpu_cores(
     come out as 0, so the learner reports non-finite parameters itself (``params_finite``, a
     warning from :func:`run`). An ``XLA_FLAGS`` setting of the flag is kept as it is.
 
+    ``ynn_reductions``: keep XLA's YNNPACK fusions of reductions. By default only matrix
+    products go to YNNPACK (``--xla_cpu_experimental_ynn_fusion_type=``
+    ``LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT``) and XLA emits the reductions itself: YNNPACK's took
+    10 ns per element for a (2048, 10) reward sum. Measured on the 2-core machine (one thread,
+    interleaved): the 10-boat fisheries step 4% faster (identical samples), one crosswalk DQN
+    run 1.007x (identical parameters), five vmapped 1.027x (the last bits of some sums differ).
+    An ``XLA_FLAGS`` setting of the flag is kept as it is.
+
     Only for the CPU backend: with accelerators, or when JAX is already running with another
     count, it changes nothing (a warning says so).
     """
@@ -195,6 +204,8 @@ def use_cpu_cores(
         )
     if not nan_min_max and not started:
         os.environ["XLA_FLAGS"] = _with_flag(os.environ.get("XLA_FLAGS", ""), _FAST_MIN_MAX)
+    if not ynn_reductions and not started:
+        os.environ["XLA_FLAGS"] = _with_flag(os.environ.get("XLA_FLAGS", ""), _YNN_PRODUCTS_ONLY)
     unroll_threefry_on_cpu()
     try:
         jax.config.update("jax_num_cpu_devices", count)
@@ -216,6 +227,7 @@ def use_cpu_cores(
 _THREADS_ENV = "PJRT_NPROC"
 _TREE_REDUCTION_PASS = "tree_reduction_rewriter"
 _FAST_MIN_MAX = "--xla_cpu_enable_fast_min_max=true"
+_YNN_PRODUCTS_ONLY = "--xla_cpu_experimental_ynn_fusion_type=LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"
 
 
 def unroll_threefry_on_cpu() -> bool:

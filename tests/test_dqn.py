@@ -337,12 +337,17 @@ def test_the_thread_setting_reaches_xla_before_it_starts():
         # Long reductions stay one reduce (XLA would split them into a reduce-window tree).
         hlo = jax.jit(jnp.sum).lower(jnp.ones(1000)).compile().as_text()
         assert "reduce-window" not in hlo
+        # Reductions are XLA's own, not YNNPACK fusions (products still go to YNNPACK).
+        hlo = jax.jit(lambda x: (x * x - 3.0).sum()).lower(jnp.ones((2048, 10))).compile()
+        assert "ynn" not in hlo.as_text()
         print("ok")
         """
     )
     _run_ok(script, timeout=120)
     kept = script.replace("threads=1)", "threads=1, tree_reductions=True)")
     _run_ok(kept.replace('"reduce-window" not in hlo', '"reduce-window" in hlo'), timeout=120)
+    ynn = script.replace("threads=1)", "threads=1, ynn_reductions=True)")
+    _run_ok(ynn.replace('"ynn" not in hlo.as_text()', '"ynn" in hlo.as_text()'), timeout=120)
 
 
 def test_disabling_an_xla_pass_keeps_the_users_flags():
