@@ -8,7 +8,10 @@
   ``vmap``: one vectorised program split over the devices);
 * the single-boat fisheries DQN (1 x 16);
 * in a second process, the setting for a single run: one device with one XLA thread
-  (``DCJAX_CPU_DEVICES=1 DCJAX_CPU_THREADS=1``; see ``sweep.use_cpu_cores``).
+  (``DCJAX_CPU_DEVICES=1 DCJAX_CPU_THREADS=1``; see ``sweep.use_cpu_cores``);
+* in a third, the map mode's five runs with one XLA thread per run (``DCJAX_CPU_THREADS=5``):
+  XLA's CPU thread pool is shared by all running programs, and five programs on two threads
+  measured slower than on five (the operating system then shares the two cores among them).
 
 Where the time goes, for one crosswalk run: the environment alone with random actions, and the
 cost of one gradient update (replay sampling and priority updates included) from the
@@ -144,16 +147,21 @@ def _fisheries_rows(n: int, repeats: int, run_counts) -> list[dict]:
     return _rows("fisheries single-boat DQN (1 x 16, PER)", trainer, n, repeats, settings)
 
 
-def _one_thread_rows(args) -> list[dict]:
-    """The single-run setting (one device, one thread: sweep.use_cpu_cores) needs its own
-    XLA client, hence its own process."""
-    env = {**os.environ, "DCJAX_CPU_DEVICES": "1", "DCJAX_CPU_THREADS": "1"}
+def _child_rows(args, part: str, devices: str | None, threads: int) -> list[dict]:
+    """Rows timed with another device or thread setting (read once, when XLA's CPU client
+    starts), hence in their own process: ``part`` names what the child times."""
+    env = {**os.environ, "DCJAX_CPU_THREADS": str(threads)}
+    if devices is not None:
+        env["DCJAX_CPU_DEVICES"] = devices
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, "-m", "benchmarks.train_throughput", "--out", tmp]
         cmd += ["--num-envs", str(args.num_envs), "--chunk", str(args.chunk)]
-        cmd += ["--repeats", str(args.repeats), "--one-thread-part"]
+        cmd += ["--repeats", str(args.repeats), "--part", part]
         subprocess.run(cmd, env=env, check=True)
         return json.loads((Path(tmp) / "rows.json").read_text())
+
+
+_PARTS = ("one-thread", "thread-per-run")
 
 
 def main(argv=None) -> None:
@@ -167,15 +175,23 @@ def main(argv=None) -> None:
     parser.add_argument("--chunk", type=positive_int, default=20_000, help="samples per chunk")
     parser.add_argument("--repeats", type=positive_int, default=5)
     parser.add_argument(
-        "--skip-one-thread", action="store_true", help="omit the one-device, one-thread rows"
+        "--skip-children",
+        action="store_true",
+        help="omit the rows of other thread settings (one device with one thread; a thread "
+        "per run)",
     )
-    parser.add_argument("--one-thread-part", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--part", choices=_PARTS, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     n, chunk = args.num_envs, args.chunk
 
-    if args.one_thread_part:  # the child of _one_thread_rows
+    if args.part == "one-thread":  # children of _child_rows
         rows = _crosswalk_rows(n, chunk, args.repeats, ((1, "map"), (5, "vmap")))
         rows += _fisheries_rows(n, args.repeats, (1,))
+        write_json(args.out / "rows.json", rows)
+        return
+    if args.part == "thread-per-run":
+        rows = _crosswalk_rows(n, chunk, args.repeats, ((5, "map"),))
+        rows += _fisheries_rows(n, args.repeats, (5,))
         write_json(args.out / "rows.json", rows)
         return
 
@@ -205,8 +221,10 @@ def main(argv=None) -> None:
     print({k: round(v, 1) if isinstance(v, float) else v for k, v in breakdown.items()})
 
     rows += _fisheries_rows(n, args.repeats, (1, 5))
-    if not args.skip_one_thread:
-        rows += _one_thread_rows(args)
+    if not args.skip_children:
+        rows += _child_rows(args, "one-thread", devices="1", threads=1)
+        # map mode: one XLA thread per run (five), the devices as before
+        rows += _child_rows(args, "thread-per-run", devices=None, threads=5)
 
     out = args.out / "train_throughput.json"
     write_json(
