@@ -159,7 +159,9 @@ def use_cpu_cores(
     thread per core). A training run is thousands of tiny operations in a row, and with two
     threads XLA hands them back and forth between the cores: one device with one thread ran
     one crosswalk DQN run 1.5x faster on the 2-core machine (54.1k samples/s against 35.5k), while
-    two devices need two threads (with one, they take turns). XLA splits large reductions by
+    two devices need two threads (with one, they take turns). A ``map`` sweep of R runs shares
+    the pool among R programs: one thread per run measured fastest (five crosswalk runs, 90.2k
+    samples/s against 71.8k with two threads and 68.6k with eight). XLA splits large reductions by
     thread count, so results differ in the last bits between thread settings (as they do
     between ``vmap`` widths); a given setting always gives the same results.
 
