@@ -147,9 +147,18 @@ def _fisheries_rows(n: int, repeats: int, run_counts) -> list[dict]:
     return _rows("fisheries single-boat DQN (1 x 16, PER)", trainer, n, repeats, settings)
 
 
-def _child_rows(args, part: str, devices: str | None, threads: int) -> list[dict]:
-    """Rows timed with another device or thread setting (read once, when XLA's CPU client
-    starts), hence in their own process: ``part`` names what the child times."""
+# Rows timed with another device or thread setting, which XLA's CPU client reads once when it
+# starts, hence each in its own process: part -> (DCJAX_CPU_DEVICES or None for the default,
+# DCJAX_CPU_THREADS, crosswalk (runs, mode) settings, fisheries run counts).
+_PARTS = {
+    "one-thread": ("1", 1, ((1, "map"), (5, "vmap")), (1,)),
+    "thread-per-run": (None, 5, ((5, "map"),), (5,)),  # map mode: one XLA thread per run
+}
+
+
+def _child_rows(args, part: str) -> list[dict]:
+    """The rows of ``part`` (see ``_PARTS``), timed by a child process."""
+    devices, threads, _, _ = _PARTS[part]
     env = {**os.environ, "DCJAX_CPU_THREADS": str(threads)}
     if devices is not None:
         env["DCJAX_CPU_DEVICES"] = devices
@@ -159,9 +168,6 @@ def _child_rows(args, part: str, devices: str | None, threads: int) -> list[dict
         cmd += ["--repeats", str(args.repeats), "--part", part]
         subprocess.run(cmd, env=env, check=True)
         return json.loads((Path(tmp) / "rows.json").read_text())
-
-
-_PARTS = ("one-thread", "thread-per-run")
 
 
 def main(argv=None) -> None:
@@ -180,18 +186,14 @@ def main(argv=None) -> None:
         help="omit the rows of other thread settings (one device with one thread; a thread "
         "per run)",
     )
-    parser.add_argument("--part", choices=_PARTS, help=argparse.SUPPRESS)
+    parser.add_argument("--part", choices=list(_PARTS), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     n, chunk = args.num_envs, args.chunk
 
-    if args.part == "one-thread":  # children of _child_rows
-        rows = _crosswalk_rows(n, chunk, args.repeats, ((1, "map"), (5, "vmap")))
-        rows += _fisheries_rows(n, args.repeats, (1,))
-        write_json(args.out / "rows.json", rows)
-        return
-    if args.part == "thread-per-run":
-        rows = _crosswalk_rows(n, chunk, args.repeats, ((5, "map"),))
-        rows += _fisheries_rows(n, args.repeats, (5,))
+    if args.part is not None:  # a child of _child_rows
+        _, _, crosswalk_settings, fisheries_runs = _PARTS[args.part]
+        rows = _crosswalk_rows(n, chunk, args.repeats, crosswalk_settings)
+        rows += _fisheries_rows(n, args.repeats, fisheries_runs)
         write_json(args.out / "rows.json", rows)
         return
 
@@ -222,9 +224,8 @@ def main(argv=None) -> None:
 
     rows += _fisheries_rows(n, args.repeats, (1, 5))
     if not args.skip_children:
-        rows += _child_rows(args, "one-thread", devices="1", threads=1)
-        # map mode: one XLA thread per run (five), the devices as before
-        rows += _child_rows(args, "thread-per-run", devices=None, threads=5)
+        for part in _PARTS:
+            rows += _child_rows(args, part)
 
     out = args.out / "train_throughput.json"
     write_json(
