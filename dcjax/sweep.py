@@ -150,6 +150,7 @@ def use_cpu_cores(
     tree_reductions: bool = False,
     nan_min_max: bool = False,
     ynn_reductions: bool = False,
+    full_unrolling: bool = False,
 ) -> int:
     """Make ``count`` CPU cores (default: all) separate JAX devices, so that sweeps spread
     their runs over them (measured on 2 cores: 5 crosswalk runs vmapped, 40.7k samples/s on one
@@ -189,6 +190,19 @@ def use_cpu_cores(
     run 1.007x (identical parameters), five vmapped 1.027x (the last bits of some sums differ).
     An ``XLA_FLAGS`` setting of the flag is kept as it is.
 
+    ``full_unrolling``: keep LLVM's default threshold for unrolling short loops completely. By
+    default it is lowered (``--xla_backend_extra_options=-unroll-threshold=50``): XLA emits an
+    elementwise operation on an array of shape (rows, k) as a loop over rows around a loop over
+    the k columns, and LLVM unrolls that inner loop completely for k up to about 32 and then
+    leaves it as scalar code, where the loop it would otherwise vectorise runs several times
+    faster. A network of width 32 or 16 on a batch of 32 is made of such arrays (a bias and
+    ReLU on (32, 32): 700 ns against 95 ns). Measured on the 2-core machine: one crosswalk DQN
+    run 1.11x (55.1k to 61.6k samples/s, one thread), five vmapped on two devices 1.12x
+    (86.5k to 96.7k), one single-boat fisheries run 1.14x; both environments' steps unchanged
+    (their samples are identical). Another rounding of some sums, so also a setting to keep
+    fixed. Not applied when an accelerator plugin is installed (the option would reach its
+    compiler too), nor where ``XLA_FLAGS`` already sets ``-unroll-threshold``.
+
     Only for the CPU backend: with accelerators, or when JAX is already running with another
     count, it changes nothing (a warning says so).
     """
@@ -208,6 +222,10 @@ def use_cpu_cores(
         os.environ["XLA_FLAGS"] = _with_flag(os.environ.get("XLA_FLAGS", ""), _FAST_MIN_MAX)
     if not ynn_reductions and not started:
         os.environ["XLA_FLAGS"] = _with_flag(os.environ.get("XLA_FLAGS", ""), _YNN_PRODUCTS_ONLY)
+    if not full_unrolling and not started and not _accelerator_plugin_installed():
+        os.environ["XLA_FLAGS"] = _with_backend_option(
+            os.environ.get("XLA_FLAGS", ""), *_UNROLL_THRESHOLD
+        )
     unroll_threefry_on_cpu()
     try:
         jax.config.update("jax_num_cpu_devices", count)
@@ -230,6 +248,10 @@ _THREADS_ENV = "PJRT_NPROC"
 _TREE_REDUCTION_PASS = "tree_reduction_rewriter"
 _FAST_MIN_MAX = "--xla_cpu_enable_fast_min_max=true"
 _YNN_PRODUCTS_ONLY = "--xla_cpu_experimental_ynn_fusion_type=LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"
+_BACKEND_OPTIONS = "--xla_backend_extra_options"
+# 50 rather than LLVM's 300 (see use_cpu_cores); 100 measured the same for the crosswalk DQN but
+# left a width-16 network (the fisheries') unrolled, 0 the same as 50.
+_UNROLL_THRESHOLD = ("-unroll-threshold", "50")
 
 
 def unroll_threefry_on_cpu() -> bool:
@@ -272,6 +294,30 @@ def _with_flag(flags: str, flag: str) -> str:
     if any(part.split("=", 1)[0] == name for part in parts):
         return flags
     return " ".join([*parts, flag])
+
+
+def _with_backend_option(flags: str, key: str, value: str) -> str:
+    """``XLA_FLAGS`` with ``key=value`` added to the backend's extra options (a comma-separated
+    list, passed on to LLVM on the CPU), unless the user's flags set ``key`` there already."""
+    parts = flags.split()
+    for i, part in enumerate(parts):
+        name, _, options = part.partition("=")
+        if name == _BACKEND_OPTIONS:
+            if any(opt.split("=", 1)[0] == key for opt in options.split(",")):
+                return flags
+            parts[i] = f"{name}={options},{key}={value}" if options else f"{name}={key}={value}"
+            return " ".join(parts)
+    return " ".join([*parts, f"{_BACKEND_OPTIONS}={key}={value}"])
+
+
+def _accelerator_plugin_installed() -> bool:
+    """Whether a JAX GPU or TPU plugin can be imported (without importing it)."""
+    import importlib.util
+
+    names = ("jax_cuda12_plugin", "jax_cuda13_plugin", "jax_rocm60_plugin", "jax_rocm7_plugin")
+    if any(importlib.util.find_spec(name) is not None for name in names):
+        return True
+    return importlib.util.find_spec("libtpu") is not None
 
 
 def cpu_threads() -> int:

@@ -332,6 +332,8 @@ def test_the_thread_setting_reaches_xla_before_it_starts():
         assert sweep.use_cpu_cores(1, threads=1) == 1
         assert os.environ["PJRT_NPROC"] == "1"
         assert "--xla_cpu_enable_fast_min_max=true" in os.environ["XLA_FLAGS"].split()
+        unroll = "--xla_backend_extra_options=-unroll-threshold=50"
+        assert unroll in os.environ["XLA_FLAGS"].split()
         import jax, jax.numpy as jnp
         assert float(jnp.arange(4.0).sum()) == 6.0
         # Long reductions stay one reduce (XLA would split them into a reduce-window tree).
@@ -348,6 +350,19 @@ def test_the_thread_setting_reaches_xla_before_it_starts():
     _run_ok(kept.replace('"reduce-window" not in hlo', '"reduce-window" in hlo'), timeout=120)
     ynn = script.replace("threads=1)", "threads=1, ynn_reductions=True)")
     _run_ok(ynn.replace('"ynn" not in hlo.as_text()', '"ynn" in hlo.as_text()'), timeout=120)
+    unrolled = script.replace("threads=1)", "threads=1, full_unrolling=True)")
+    _run_ok(unrolled.replace("assert unroll in", "assert unroll not in"), timeout=120)
+
+
+def test_a_backend_option_is_added_unless_the_user_set_it():
+    add = lambda flags: sweep._with_backend_option(flags, "-k", "5")
+    assert add("") == "--xla_backend_extra_options=-k=5"
+    assert add("--b=1") == "--b=1 --xla_backend_extra_options=-k=5"
+    assert add("--xla_backend_extra_options=-j=1 --b=1") == (
+        "--xla_backend_extra_options=-j=1,-k=5 --b=1"
+    )
+    assert add("--xla_backend_extra_options=-j,-k=7") == "--xla_backend_extra_options=-j,-k=7"
+    assert add("--xla_backend_extra_options=") == "--xla_backend_extra_options=-k=5"
 
 
 def test_disabling_an_xla_pass_keeps_the_users_flags():
