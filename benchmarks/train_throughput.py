@@ -5,13 +5,16 @@
 * the crosswalk DQN of the paper (10 pedestrians, k = 4: 88 inputs, 4 x 32 dueling, batch 32,
   train_freq 4, prioritized replay of 400k) with 1 run, and with 5 runs in both sweep modes
   (``map``: every run its own program, the five executed concurrently, bit-identical per run;
-  ``vmap``: one vectorised program split over the devices);
+  ``vmap``: one vectorised program split over the devices), at the commands' 16 parallel
+  environments and, for five vmapped runs, at ``--wide-num-envs`` (80): the same
+  update-to-sample ratio, with the per-step work of acting and storing shared by more samples;
 * the single-boat fisheries DQN (1 x 16);
-* in a second process, the setting for a single run: one device with one XLA thread
-  (``DCJAX_CPU_DEVICES=1 DCJAX_CPU_THREADS=1``; see ``sweep.use_cpu_cores``);
-* in a third, the map mode's five runs with one XLA thread per run (``DCJAX_CPU_THREADS=5``):
-  XLA's CPU thread pool is shared by all running programs, and five programs on two threads
-  measured slower than on five (the operating system then shares the two cores among them).
+* in child processes (XLA reads its settings once, when it starts): the setting for a single
+  run, one device with one XLA thread (``DCJAX_CPU_DEVICES=1 DCJAX_CPU_THREADS=1``; see
+  ``sweep.use_cpu_cores``); the map mode's five runs with one XLA thread per run
+  (``DCJAX_CPU_THREADS=5``: XLA's CPU thread pool is shared by all running programs, and five
+  programs on two threads measured slower than on five); and the opt-in faster code for small
+  networks (``DCJAX_UNROLL_THRESHOLD=50``, which rounds differently), see ``_PARTS``.
 
 Where the time goes, for one crosswalk run: the environment alone with random actions, and the
 cost of one gradient update (replay sampling and priority updates included) from the
@@ -115,24 +118,44 @@ def env_only(num_envs: int, steps: int, repeats: int) -> float:
     return row["median_s"] / steps
 
 
-def _rows(task: str, trainer, n: int, repeats: int, settings) -> list[dict]:
-    """One row per (runs, mode) in ``settings`` (timed in turns), printed."""
+def _rows(task: str, trainers: dict, repeats: int, settings) -> list[dict]:
+    """One row per (runs, mode, num_envs) in ``settings`` (timed in turns), printed;
+    ``trainers`` maps num_envs to the trainer."""
+    timings = _time_settings([(trainers[n], runs, mode) for runs, mode, n in settings], repeats)
     rows = []
-    for timing in _time_settings([(trainer, runs, mode) for runs, mode in settings], repeats):
-        row = {"task": task, "num_envs": n, "xla_cpu_threads": sweep.cpu_threads(), **timing}
+    for (_, _, n), timing in zip(settings, timings, strict=True):
+        row = {
+            "task": task,
+            "num_envs": n,
+            "xla_cpu_threads": sweep.cpu_threads(),
+            "llvm_unroll_threshold": _unroll_threshold(),
+            **timing,
+        }
         rows.append(row)
         runs, mode = row["runs"], row["mode"]
         print(
-            f"{task}, {runs} run(s), {mode}, {row['devices']} device(s), "
-            f"{row['xla_cpu_threads']} thread(s): {row['samples_per_s']:,.0f} samples/s",
+            f"{task}, {n} envs, {runs} run(s), {mode}, {row['devices']} device(s), "
+            f"{row['xla_cpu_threads']} thread(s), unroll threshold "
+            f"{row['llvm_unroll_threshold']}: {row['samples_per_s']:,.0f} samples/s",
             flush=True,
         )
     return rows
 
 
-def _crosswalk_rows(n: int, chunk: int, repeats: int, settings) -> list[dict]:
-    trainer = crosswalk_trainer(n, chunk, eval_episodes=10)
-    return _rows("crosswalk DQN (88 inputs, 4 x 32, PER)", trainer, n, repeats, settings)
+def _unroll_threshold() -> str:
+    """LLVM's unroll threshold as XLA_FLAGS set it ("default": LLVM's own, 300)."""
+    for part in os.environ.get("XLA_FLAGS", "").split():
+        if part.startswith("--xla_backend_extra_options="):
+            for option in part.split("=", 1)[1].split(","):
+                if option.startswith("-unroll-threshold="):
+                    return option.split("=", 1)[1]
+    return "default"
+
+
+def _crosswalk_rows(chunk: int, repeats: int, settings) -> list[dict]:
+    """``settings``: (runs, mode, num_envs) tuples."""
+    trainers = {n: crosswalk_trainer(n, chunk, eval_episodes=10) for _, _, n in settings}
+    return _rows("crosswalk DQN (88 inputs, 4 x 32, PER)", trainers, repeats, settings)
 
 
 def _fisheries_rows(n: int, repeats: int, run_counts) -> list[dict]:
@@ -143,28 +166,48 @@ def _fisheries_rows(n: int, repeats: int, run_counts) -> list[dict]:
         100 * 10_000, num_envs=n, train_start=0, eval_every=10_000, eval_episodes=10
     )
     trainer = dqn.make_train(fconfig, env, qmodel, params)
-    settings = [(runs, "map") for runs in run_counts]
-    return _rows("fisheries single-boat DQN (1 x 16, PER)", trainer, n, repeats, settings)
+    settings = [(runs, "map", n) for runs in run_counts]
+    return _rows("fisheries single-boat DQN (1 x 16, PER)", {n: trainer}, repeats, settings)
 
 
-# Rows timed with another device or thread setting, which XLA's CPU client reads once when it
-# starts, hence each in its own process: part -> (DCJAX_CPU_DEVICES or None for the default,
-# DCJAX_CPU_THREADS, crosswalk (runs, mode) settings, fisheries run counts).
+# Rows timed with other XLA settings, which XLA reads once when it starts, hence each in its
+# own process: part -> (environment variables for sweep.use_cpu_cores, crosswalk (runs, mode,
+# num_envs) settings with None for --num-envs and "wide" for --wide-num-envs, fisheries run
+# counts).
 _PARTS = {
-    "one-thread": ("1", 1, ((1, "map"), (5, "vmap")), (1,)),
-    "thread-per-run": (None, 5, ((5, "map"),), (5,)),  # map mode: one XLA thread per run
+    "one-thread": (
+        {"DCJAX_CPU_DEVICES": "1", "DCJAX_CPU_THREADS": "1"},
+        ((1, "map", None), (5, "vmap", None)),
+        (1,),
+    ),
+    # map mode: one XLA thread per run
+    "thread-per-run": ({"DCJAX_CPU_THREADS": "5"}, ((5, "map", None),), (5,)),
+    # the opt-in faster code for small networks (it rounds differently: sweep.use_cpu_cores)
+    "short-unrolling": (
+        {"DCJAX_UNROLL_THRESHOLD": "50"},
+        ((5, "vmap", None), (5, "vmap", "wide")),
+        (1,),
+    ),
+    "short-unrolling-one-thread": (
+        {"DCJAX_CPU_DEVICES": "1", "DCJAX_CPU_THREADS": "1", "DCJAX_UNROLL_THRESHOLD": "50"},
+        ((1, "map", None),),
+        (),
+    ),
 }
+
+
+def _part_settings(args, part: str) -> list[tuple]:
+    sizes = {None: args.num_envs, "wide": args.wide_num_envs}
+    return [(runs, mode, sizes[n]) for runs, mode, n in _PARTS[part][1]]
 
 
 def _child_rows(args, part: str) -> list[dict]:
     """The rows of ``part`` (see ``_PARTS``), timed by a child process."""
-    devices, threads, _, _ = _PARTS[part]
-    env = {**os.environ, "DCJAX_CPU_THREADS": str(threads)}
-    if devices is not None:
-        env["DCJAX_CPU_DEVICES"] = devices
+    env = {**os.environ, **_PARTS[part][0]}
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, "-m", "benchmarks.train_throughput", "--out", tmp]
-        cmd += ["--num-envs", str(args.num_envs), "--chunk", str(args.chunk)]
+        cmd += ["--num-envs", str(args.num_envs), "--wide-num-envs", str(args.wide_num_envs)]
+        cmd += ["--chunk", str(args.chunk)]
         cmd += ["--repeats", str(args.repeats), "--part", part]
         subprocess.run(cmd, env=env, check=True)
         return json.loads((Path(tmp) / "rows.json").read_text())
@@ -177,27 +220,38 @@ def main(argv=None) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--num-envs", type=positive_int, default=16)
+    parser.add_argument("--num-envs", type=positive_int, default=16, help="as the commands")
+    parser.add_argument(
+        "--wide-num-envs",
+        type=positive_int,
+        default=80,
+        help="a wider setting of the same speed knob, for five vmapped runs",
+    )
     parser.add_argument("--chunk", type=positive_int, default=20_000, help="samples per chunk")
     parser.add_argument("--repeats", type=positive_int, default=5)
     parser.add_argument(
         "--skip-children",
         action="store_true",
-        help="omit the rows of other thread settings (one device with one thread; a thread "
-        "per run)",
+        help="omit the rows of other XLA settings (one device with one thread; a thread per "
+        "run; the shorter unrolling)",
     )
     parser.add_argument("--part", choices=list(_PARTS), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     n, chunk = args.num_envs, args.chunk
 
+    for size in (n, args.wide_num_envs):
+        if chunk % size or size % 4 and 4 % size:
+            parser.error(f"--chunk {chunk} must be a multiple of {size} envs, and 4 of them")
     if args.part is not None:  # a child of _child_rows
-        _, _, crosswalk_settings, fisheries_runs = _PARTS[args.part]
-        rows = _crosswalk_rows(n, chunk, args.repeats, crosswalk_settings)
-        rows += _fisheries_rows(n, args.repeats, fisheries_runs)
+        rows = _crosswalk_rows(chunk, args.repeats, _part_settings(args, args.part))
+        if _PARTS[args.part][2]:
+            rows += _fisheries_rows(n, args.repeats, _PARTS[args.part][2])
         write_json(args.out / "rows.json", rows)
         return
 
-    rows = _crosswalk_rows(n, chunk, args.repeats, ((1, "map"), (5, "map"), (5, "vmap")))
+    wide = args.wide_num_envs
+    settings = ((1, "map", n), (5, "map", n), (5, "vmap", n), (5, "vmap", wide))
+    rows = _crosswalk_rows(chunk, args.repeats, settings)
 
     # Where the time goes (one run). Updates are masked, never skipped (a conditional would
     # copy the replay buffer), so learning cannot simply be switched off: instead the same

@@ -150,7 +150,7 @@ def use_cpu_cores(
     tree_reductions: bool = False,
     nan_min_max: bool = False,
     ynn_reductions: bool = False,
-    full_unrolling: bool = False,
+    unroll_threshold: int | None = None,
 ) -> int:
     """Make ``count`` CPU cores (default: all) separate JAX devices, so that sweeps spread
     their runs over them (measured on 2 cores: 5 crosswalk runs vmapped, 40.7k samples/s on one
@@ -190,18 +190,19 @@ def use_cpu_cores(
     run 1.007x (identical parameters), five vmapped 1.027x (the last bits of some sums differ).
     An ``XLA_FLAGS`` setting of the flag is kept as it is.
 
-    ``full_unrolling``: keep LLVM's default threshold for unrolling short loops completely. By
-    default it is lowered (``--xla_backend_extra_options=-unroll-threshold=50``): XLA emits an
-    elementwise operation on an array of shape (rows, k) as a loop over rows around a loop over
-    the k columns, and LLVM unrolls that inner loop completely for k up to about 32 and then
-    leaves it as scalar code, where the loop it would otherwise vectorise runs several times
-    faster. A network of width 32 or 16 on a batch of 32 is made of such arrays (a bias and
-    ReLU on (32, 32): 700 ns against 95 ns). Measured on the 2-core machine: one crosswalk DQN
-    run 1.11x (55.1k to 61.6k samples/s, one thread), five vmapped on two devices 1.12x
-    (86.5k to 96.7k), one single-boat fisheries run 1.14x; both environments' steps unchanged
-    (their samples are identical). Another rounding of some sums, so also a setting to keep
-    fixed. Not applied when an accelerator plugin is installed (the option would reach its
-    compiler too), nor where ``XLA_FLAGS`` already sets ``-unroll-threshold``.
+    ``unroll_threshold``: LLVM's size limit for unrolling short loops completely (None: its
+    default, 300). XLA emits an elementwise operation on an array of shape (rows, k) as a loop
+    over rows around a loop over the k columns; LLVM unrolls that inner loop completely for k up
+    to about 32 and then leaves it as scalar code, where the loop it would otherwise vectorise
+    runs several times faster. A network of width 32 or 16 on a batch of 32 is made of such
+    arrays (a bias and ReLU on (32, 32): 700 ns, 95 ns at 50). Measured at 50 on the 2-core
+    machine: one crosswalk DQN run 1.11x (55.1k to 61.6k samples/s, one thread), five vmapped
+    on two devices 1.12x, one single-boat fisheries run 1.14x; both environments' steps
+    unchanged (their samples identical). Not the default: some sums round differently, so runs
+    take other trajectories than the committed results (of five single-pedestrian crosswalk
+    seeds, 500k samples, one then ended on a policy that waits: success 81% against 99.6%).
+    Ignored when an accelerator plugin is installed (the option would reach its compiler
+    too) or where ``XLA_FLAGS`` sets ``-unroll-threshold`` already.
 
     Only for the CPU backend: with accelerators, or when JAX is already running with another
     count, it changes nothing (a warning says so).
@@ -222,9 +223,15 @@ def use_cpu_cores(
         os.environ["XLA_FLAGS"] = _with_flag(os.environ.get("XLA_FLAGS", ""), _FAST_MIN_MAX)
     if not ynn_reductions and not started:
         os.environ["XLA_FLAGS"] = _with_flag(os.environ.get("XLA_FLAGS", ""), _YNN_PRODUCTS_ONLY)
-    if not full_unrolling and not started and not _accelerator_plugin_installed():
+    if unroll_threshold is not None and (
+        not isinstance(unroll_threshold, int)
+        or isinstance(unroll_threshold, bool)
+        or unroll_threshold < 0
+    ):
+        raise ValueError(f"invalid unroll_threshold={unroll_threshold!r}: needs an int >= 0")
+    if unroll_threshold is not None and not started and not _accelerator_plugin_installed():
         os.environ["XLA_FLAGS"] = _with_backend_option(
-            os.environ.get("XLA_FLAGS", ""), *_UNROLL_THRESHOLD
+            os.environ.get("XLA_FLAGS", ""), "-unroll-threshold", str(unroll_threshold)
         )
     unroll_threefry_on_cpu()
     try:
@@ -249,9 +256,6 @@ _TREE_REDUCTION_PASS = "tree_reduction_rewriter"
 _FAST_MIN_MAX = "--xla_cpu_enable_fast_min_max=true"
 _YNN_PRODUCTS_ONLY = "--xla_cpu_experimental_ynn_fusion_type=LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"
 _BACKEND_OPTIONS = "--xla_backend_extra_options"
-# 50 rather than LLVM's 300 (see use_cpu_cores); 100 measured the same for the crosswalk DQN but
-# left a width-16 network (the fisheries') unrolled, 0 the same as 50.
-_UNROLL_THRESHOLD = ("-unroll-threshold", "50")
 
 
 def unroll_threefry_on_cpu() -> bool:

@@ -35,6 +35,16 @@ def positive_int(text: str) -> int:
     return value
 
 
+def non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
+
 def positive_float(text: str) -> float:
     try:
         value = float(text)
@@ -59,13 +69,18 @@ def use_all_cores() -> int:
     """The commands' device setting, before any JAX computation: every CPU core a JAX device,
     so that sweeps spread their runs over the cores (``DCJAX_CPU_DEVICES=N`` for N devices;
     ``DCJAX_CPU_THREADS=T`` sizes XLA's thread pool: ``DCJAX_CPU_DEVICES=1 DCJAX_CPU_THREADS=1``
-    is the fastest setting for a single training run, see ``sweep.use_cpu_cores``)."""
+    is the fastest setting for a single training run; ``DCJAX_UNROLL_THRESHOLD=50`` the faster
+    code for small networks, which rounds differently: see ``sweep.use_cpu_cores``)."""
     settings = {}
-    for name, arg in (("DCJAX_CPU_DEVICES", "count"), ("DCJAX_CPU_THREADS", "threads")):
+    for name, arg, parse in (
+        ("DCJAX_CPU_DEVICES", "count", positive_int),
+        ("DCJAX_CPU_THREADS", "threads", positive_int),
+        ("DCJAX_UNROLL_THRESHOLD", "unroll_threshold", non_negative_int),
+    ):
         value = os.environ.get(name)
         if value is not None:
             try:
-                settings[arg] = positive_int(value)
+                settings[arg] = parse(value)
             except argparse.ArgumentTypeError as e:
                 raise SystemExit(f"{name}: {e}") from None
     return sweep.use_cpu_cores(**settings)

@@ -314,6 +314,12 @@ def test_the_commands_device_setting(monkeypatch):
         assert use_all_cores() == 1
     with pytest.raises(ValueError, match="threads"):
         sweep.use_cpu_cores(1, threads=0)
+    with pytest.raises(ValueError, match="unroll_threshold"):
+        sweep.use_cpu_cores(1, unroll_threshold=-1)
+    monkeypatch.setenv("DCJAX_UNROLL_THRESHOLD", "-3")
+    with pytest.raises(SystemExit, match="DCJAX_UNROLL_THRESHOLD"):
+        use_all_cores()
+    monkeypatch.delenv("DCJAX_UNROLL_THRESHOLD")
     monkeypatch.setenv("PJRT_NPROC", "3")  # what XLA reads, as the benchmark reports it
     assert sweep.cpu_threads() == 3
     monkeypatch.delenv("PJRT_NPROC")
@@ -333,7 +339,7 @@ def test_the_thread_setting_reaches_xla_before_it_starts():
         assert os.environ["PJRT_NPROC"] == "1"
         assert "--xla_cpu_enable_fast_min_max=true" in os.environ["XLA_FLAGS"].split()
         unroll = "--xla_backend_extra_options=-unroll-threshold=50"
-        assert unroll in os.environ["XLA_FLAGS"].split()
+        assert unroll not in os.environ["XLA_FLAGS"].split()
         import jax, jax.numpy as jnp
         assert float(jnp.arange(4.0).sum()) == 6.0
         # Long reductions stay one reduce (XLA would split them into a reduce-window tree).
@@ -350,8 +356,8 @@ def test_the_thread_setting_reaches_xla_before_it_starts():
     _run_ok(kept.replace('"reduce-window" not in hlo', '"reduce-window" in hlo'), timeout=120)
     ynn = script.replace("threads=1)", "threads=1, ynn_reductions=True)")
     _run_ok(ynn.replace('"ynn" not in hlo.as_text()', '"ynn" in hlo.as_text()'), timeout=120)
-    unrolled = script.replace("threads=1)", "threads=1, full_unrolling=True)")
-    _run_ok(unrolled.replace("assert unroll in", "assert unroll not in"), timeout=120)
+    short = script.replace("threads=1)", "threads=1, unroll_threshold=50)")
+    _run_ok(short.replace("assert unroll not in", "assert unroll in"), timeout=120)
 
 
 def test_a_backend_option_is_added_unless_the_user_set_it():
