@@ -197,7 +197,7 @@ def use_cpu_cores(
     runs several times faster. A network of width 32 or 16 on a batch of 32 is made of such
     arrays (a bias and ReLU on (32, 32): 700 ns, 95 ns at 50). Measured at 50 on the 2-core
     machine: one crosswalk DQN run 1.11x (55.1k to 61.6k samples/s, one thread), five vmapped
-    on two devices 1.12x, one single-boat fisheries run 1.14x; both environments' steps
+    on two devices 1.12x, one single-boat fisheries run 1.14x (one thread); both environments' steps
     unchanged (their samples identical). Not the default: some sums round differently, so runs
     take other trajectories than the committed results (of five single-pedestrian crosswalk
     seeds, 500k samples, one then ended on a policy that waits: success 81% against 99.6%).
