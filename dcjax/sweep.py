@@ -238,10 +238,11 @@ def use_cpu_cores(
         jax.config.update("jax_num_cpu_devices", count)
     except RuntimeError:  # JAX's backends already exist
         pass
-    if jax.default_backend() == "cpu" and (
-        jax.device_count() != count or (threads is not None and started)
-    ):
+    late = started and (threads is not None or unroll_threshold is not None)
+    if jax.default_backend() == "cpu" and (jax.device_count() != count or late):
         what = f"{count}" if threads is None else f"{count}, threads={threads}"
+        if unroll_threshold is not None:
+            what += f", unroll_threshold={unroll_threshold}"
         warnings.warn(
             f"JAX already runs with {jax.device_count()} CPU device(s); use_cpu_cores({what}) "
             "must come before the first JAX computation",

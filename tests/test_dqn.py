@@ -319,6 +319,10 @@ def test_the_commands_device_setting(monkeypatch):
     monkeypatch.setenv("DCJAX_UNROLL_THRESHOLD", "-3")
     with pytest.raises(SystemExit, match="DCJAX_UNROLL_THRESHOLD"):
         use_all_cores()
+    monkeypatch.setenv("DCJAX_UNROLL_THRESHOLD", "50")
+    monkeypatch.delenv("DCJAX_CPU_THREADS")
+    with pytest.warns(UserWarning, match="unroll_threshold=50"):  # too late here as well
+        assert use_all_cores() == 1
     monkeypatch.delenv("DCJAX_UNROLL_THRESHOLD")
     monkeypatch.setenv("PJRT_NPROC", "3")  # what XLA reads, as the benchmark reports it
     assert sweep.cpu_threads() == 3
