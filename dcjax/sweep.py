@@ -192,17 +192,18 @@ def use_cpu_cores(
 
     ``unroll_threshold``: LLVM's size limit for unrolling short loops completely (None: its
     default, 300). XLA emits an elementwise operation on an array of shape (rows, k) as a loop
-    over rows around a loop over the k columns; LLVM unrolls that inner loop completely for k up
-    to about 32 and then leaves it as scalar code, where the loop it would otherwise vectorise
-    runs several times faster. A network of width 32 or 16 on a batch of 32 is made of such
-    arrays (a bias and ReLU on (32, 32): 700 ns, 95 ns at 50). Measured at 50 on the 2-core
-    machine: one crosswalk DQN run 1.11x (55.1k to 61.6k samples/s, one thread), five vmapped
-    on two devices 1.12x, one single-boat fisheries run 1.14x (one thread); both environments' steps
-    unchanged (their samples identical). Not the default: some sums round differently, so runs
-    take other trajectories than the committed results (of five single-pedestrian crosswalk
-    seeds, 500k samples, one then ended on a policy that waits: success 81% against 99.6%).
-    Ignored when an accelerator plugin is installed (the option would reach its compiler
-    too) or where ``XLA_FLAGS`` sets ``-unroll-threshold`` already.
+    over rows around a loop over the k columns; LLVM unrolls that inner loop completely for k
+    from about 10 to 32 and then leaves it as scalar code, where the loop it would otherwise
+    vectorise runs several times faster. A network of width 32 or 16 on a batch of 32 is made
+    of such arrays (a bias and ReLU on (32, 32): 700 ns, 95 ns at 50). Measured at 50 on the
+    2-core machine: one crosswalk DQN run 1.11x (55.1k to 61.6k samples/s, one thread), five
+    vmapped on two devices 1.12x, one single-boat fisheries run 1.14x (one thread); both
+    environments' steps unchanged (their samples identical). Not the default: some sums round
+    differently, so runs take other trajectories than the committed results (five
+    single-pedestrian crosswalk seeds of 500k samples: one ended on a policy that waits,
+    success 81% against 99.6%; over ten seeds 70% against 82%). Ignored when an accelerator
+    plugin is installed (the option would reach its compiler too) or where ``XLA_FLAGS`` sets
+    ``-unroll-threshold`` already.
 
     Only for the CPU backend: with accelerators, or when JAX is already running with another
     count, it changes nothing (a warning says so).
