@@ -128,7 +128,7 @@ def _rows(task: str, trainers: dict, repeats: int, settings) -> list[dict]:
             "task": task,
             "num_envs": n,
             "xla_cpu_threads": sweep.cpu_threads(),
-            "llvm_unroll_threshold": _unroll_threshold(),
+            "llvm_unroll_threshold": sweep.unroll_threshold(),
             **timing,
         }
         rows.append(row)
@@ -140,16 +140,6 @@ def _rows(task: str, trainers: dict, repeats: int, settings) -> list[dict]:
             flush=True,
         )
     return rows
-
-
-def _unroll_threshold() -> str:
-    """LLVM's unroll threshold as XLA_FLAGS set it ("default": LLVM's own, 300)."""
-    for part in os.environ.get("XLA_FLAGS", "").split():
-        if part.startswith("--xla_backend_extra_options="):
-            for option in part.split("=", 1)[1].split(","):
-                if option.startswith("-unroll-threshold="):
-                    return option.split("=", 1)[1]
-    return "default"
 
 
 def _crosswalk_rows(chunk: int, repeats: int, settings) -> list[dict]:
@@ -239,9 +229,11 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     n, chunk = args.num_envs, args.chunk
 
-    for size in (n, args.wide_num_envs):
-        if chunk % size or size % 4 and 4 % size:
-            parser.error(f"--chunk {chunk} must be a multiple of {size} envs, and 4 of them")
+    for size in (n, args.wide_num_envs):  # the learner's own checks, before any compilation
+        try:
+            dqn.crosswalk_config(chunk * 100, num_envs=size, eval_every=chunk, train_start=0)
+        except ValueError as err:
+            parser.error(f"--num-envs / --wide-num-envs {size}, --chunk {chunk}: {err}")
     if args.part is not None:  # a child of _child_rows
         rows = _crosswalk_rows(chunk, args.repeats, _part_settings(args, args.part))
         if _PARTS[args.part][2]:

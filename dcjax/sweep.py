@@ -302,18 +302,37 @@ def _with_flag(flags: str, flag: str) -> str:
     return " ".join([*parts, flag])
 
 
+def _backend_option(flags: str, key: str) -> str | None:
+    """The value ``XLA_FLAGS`` gives ``key`` among the backend's extra options (a
+    comma-separated list, passed on to LLVM on the CPU): "" for a bare key, None if unset."""
+    for part in flags.split():
+        name, _, options = part.partition("=")
+        if name == _BACKEND_OPTIONS:
+            for option in options.split(","):
+                opt_key, _, opt_value = option.partition("=")
+                if opt_key == key:
+                    return opt_value
+    return None
+
+
 def _with_backend_option(flags: str, key: str, value: str) -> str:
-    """``XLA_FLAGS`` with ``key=value`` added to the backend's extra options (a comma-separated
-    list, passed on to LLVM on the CPU), unless the user's flags set ``key`` there already."""
+    """``XLA_FLAGS`` with ``key=value`` added to the backend's extra options, unless the
+    user's flags set ``key`` there already."""
+    if _backend_option(flags, key) is not None:
+        return flags
     parts = flags.split()
     for i, part in enumerate(parts):
         name, _, options = part.partition("=")
         if name == _BACKEND_OPTIONS:
-            if any(opt.split("=", 1)[0] == key for opt in options.split(",")):
-                return flags
             parts[i] = f"{name}={options},{key}={value}" if options else f"{name}={key}={value}"
             return " ".join(parts)
     return " ".join([*parts, f"{_BACKEND_OPTIONS}={key}={value}"])
+
+
+def unroll_threshold() -> str:
+    """LLVM's unroll threshold as ``XLA_FLAGS`` sets it ("default": LLVM's own, 300)."""
+    value = _backend_option(os.environ.get("XLA_FLAGS", ""), "-unroll-threshold")
+    return "default" if value is None else value
 
 
 def _accelerator_plugin_installed() -> bool:
