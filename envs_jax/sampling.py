@@ -43,7 +43,7 @@ _U32 = jnp.uint32
 _GOLDEN = np.uint32(0x9E3779B9)
 _INVERSION_TERMS = 48  # mean < 10: P(X >= 48) < 1e-17, far below float32 resolution
 _SMALL_MEAN = 10.0
-_FULL_WIDTH_ATTEMPTS = 4  # unrolled in the slow-path buffer; each rejects about 12% of the time
+_FULL_WIDTH_ATTEMPTS = 3  # unrolled in the smallest slow-path buffer (measured 2.5% faster than 4)
 _MIN_BUFFER = 64
 _BUFFER_FRACTION = 0.25
 _SPARSE_BUFFER_FRACTION = 1 / 32
@@ -124,6 +124,14 @@ def bd0(x: jax.Array, mean: jax.Array) -> jax.Array:
     return jnp.where(near, near_value, far_value)
 
 
+def _log1p(x: jax.Array) -> jax.Array:
+    """``log(1 + x)`` from a log and a division (Goldberg's trick, a few ulp). Not
+    ``jnp.log1p``: XLA's CPU backend calls the C library's scalar ``log1pf``, which keeps the
+    whole fused acceptance test around it scalar (measured: 6% of the fisheries step)."""
+    u = 1.0 + x
+    return jnp.where(u == 1.0, x, jnp.log(u) * (x / (u - 1.0)))
+
+
 def poisson_log_pmf(k: jax.Array, lam: jax.Array) -> jax.Array:
     """``log P(K = k)`` for K ~ Poisson(lam), k integer-valued >= 0, lam > 0."""
     k = jnp.asarray(k, jnp.float32)
@@ -147,7 +155,7 @@ def binomial_log_pmf(k: jax.Array, n: jax.Array, p: jax.Array) -> jax.Array:
         - bd0(nk, n * q)
         + 0.5 * jnp.log(n / (2.0 * math.pi * kk * nk))
     )
-    return jnp.where(k == 0, n * jnp.log1p(-p), jnp.where(k == n, n * jnp.log(p), general))
+    return jnp.where(k == 0, n * _log1p(-p), jnp.where(k == n, n * jnp.log(p), general))
 
 
 # --------------------------------------------------------------------------------------------
@@ -184,13 +192,18 @@ def _rejection_driver(
     ``invert(consts, u) -> k``: the inversion sampler. All arrays are flat ``(lanes,)``. Returns
     the sample per lane (float32, integer-valued).
 
-    Attempt j of a lane always uses the uniforms of counters (2j, 2j + 1), so the result of a
-    lane does not depend on how the lanes were batched. Every lane runs attempt 0's proposal
-    and squeeze (about 78% stop there at healthy stocks, fewer at small means). The rest, and
-    the small-mean lanes, are compacted into a buffer of a quarter of the lanes, where the full
-    tests of the first attempts run unrolled (XLA's CPU while loops are slow) and a loop
-    finishes the rare lane rejected every time; a further round runs only if more lanes than
-    the buffer holds need it (half the calls with the random policy's depleted stocks).
+    Attempt j of a lane always uses the uniforms of counters (2j, 2j + 1), and a lane's sample
+    is its first accepted attempt, so the result of a lane does not depend on how the lanes
+    were batched. Every lane runs attempt 0's proposal and squeeze (about 78% stop there at
+    healthy stocks, fewer at small means). The rest, and the small-mean lanes, are compacted
+    into a buffer of a quarter of the lanes; a further round runs only if more lanes than the
+    buffer holds need it (half the calls with the random policy's depleted stocks). In the
+    buffer, the full test runs only where it is needed: attempt 0's, then attempt 1's squeeze;
+    the ~12% left go down to a buffer a quarter the size for attempt 1's full test and attempt
+    2's squeeze, and so on to a buffer of at most 256 lanes, which runs the full tests of the
+    next attempts unrolled and a loop for the rare lane rejected every time. Measured on the
+    2-core machine: 1.15x the fisheries step of one buffer running four full attempts on all
+    its lanes (about four times the full tests), the same samples.
 
     Why the rounds and the buffer carry one array with -1 for "not yet accepted" rather than a
     sample and a flag: XLA's CPU compiler fuses the elementwise acceptance tests into every
@@ -205,27 +218,57 @@ def _rejection_driver(
     value = jnp.where(zero, 0.0, jnp.where(squeezed & ~small, value, -1.0))
     size = _buffer_size(lanes)
 
-    def settle(sub_inputs, s0, s1, valid):
-        """The sample of every buffered lane: rejection for most, inversion for small ones.
-        Padding lanes (``~valid``) count as settled at once: their results are dropped."""
-        sub = make_consts(**sub_inputs)
-        small = sub["small"] & valid
-        k_sub = jnp.where(small | ~valid, 0.0, -1.0)
-        for j in range(_FULL_WIDTH_ATTEMPTS):
+    def attempts(sub, s0, s1, k_sub, first):
+        """Full tests of attempts ``first`` .. on the unsettled lanes (< 0) of a buffer, the
+        first few unrolled (XLA's CPU while loops are slow), then a loop for the rare rest."""
+        for j in range(first, first + _FULL_WIDTH_ATTEMPTS):
             u, v = _uniform(s0, s1, 2 * j), _uniform(s0, s1, 2 * j + 1)
             k, squeezed = propose(sub, u, v)
             ok = squeezed | accept(sub, k, u, v)
             k_sub = jnp.where((k_sub < 0) & ok, k, k_sub)
 
-        def body(c):  # rejected in every unrolled attempt: about 1e-3 of the buffered lanes
+        def body(c):
             j, k_sub = c
             u, v = _uniform(s0, s1, 2 * j), _uniform(s0, s1, 2 * j + 1)
             k_new, squeezed = propose(sub, u, v)
             ok = squeezed | accept(sub, k_new, u, v)
             return j + 1, jnp.where((k_sub < 0) & ok, k_new, k_sub)
 
-        start = (jnp.uint32(_FULL_WIDTH_ATTEMPTS), k_sub)
-        _, k_sub = jax.lax.while_loop(lambda c: jnp.any(c[1] < 0), body, start)
+        start = (jnp.uint32(first + _FULL_WIDTH_ATTEMPTS), k_sub)
+        return jax.lax.while_loop(lambda c: jnp.any(c[1] < 0), body, start)[1]
+
+    def resolve(sub, s0, s1, k_sub, first):
+        """Settle the unsettled lanes (< 0) of a buffer, whose attempt ``first`` failed its
+        squeeze. Here: that attempt's full test and the next attempt's squeeze, which settle
+        about 88% of them; the lanes left (-2) are compacted into a buffer a quarter the size,
+        one level down. The smallest buffer runs ``attempts``."""
+        lanes_here = k_sub.shape[0]
+        inner = _buffer_size(lanes_here)
+        if inner == lanes_here:
+            return attempts(sub, s0, s1, k_sub, first)
+        u, v = _uniform(s0, s1, 2 * first), _uniform(s0, s1, 2 * first + 1)
+        k, _ = propose(sub, u, v)
+        accepted = accept(sub, k, u, v)
+        u, v = _uniform(s0, s1, 2 * first + 2), _uniform(s0, s1, 2 * first + 3)
+        k_next, squeezed = propose(sub, u, v)
+        later = jnp.where(squeezed, k_next, -2.0)
+        k_sub = jnp.where(k_sub < 0, jnp.where(accepted, k, later), k_sub)
+
+        def inner_round(k_sub):
+            idx, valid = _compact(k_sub == -2.0, inner)
+            sub_inner = jax.tree.map(lambda x: x[idx], sub)
+            k_inner = jnp.where(valid, -1.0, 0.0)  # padding lanes count as settled
+            k_inner = resolve(sub_inner, s0[idx], s1[idx], k_inner, first + 1)
+            return k_sub.at[jnp.where(valid, idx, lanes_here)].set(k_inner, mode="drop")
+
+        return jax.lax.while_loop(lambda k: jnp.any(k == -2.0), inner_round, k_sub)
+
+    def settle(sub_inputs, s0, s1, valid):
+        """The sample of every buffered lane: rejection for most, inversion for small ones.
+        Padding lanes (``~valid``) count as settled at once: their results are dropped."""
+        sub = make_consts(**sub_inputs)
+        small = sub["small"] & valid
+        k_sub = resolve(sub, s0, s1, jnp.where(small | ~valid, 0.0, -1.0), 0)
         return jax.lax.cond(
             jnp.any(small),
             lambda k: jnp.where(small, invert(sub, _uniform(s0, s1, 0)), k),
@@ -361,7 +404,7 @@ def _binomial_flat(seed0, seed1, n, p):
         n_c, p_c = c["n"], c["p"]
         odds = p_c / (1.0 - p_c)
         ratio = lambda j: jnp.maximum(n_c - np.float32(j), 0.0) / np.float32(j + 1.0) * odds
-        p0 = jnp.exp(n_c * jnp.log1p(-p_c))
+        p0 = jnp.exp(n_c * _log1p(-p_c))
         return jnp.minimum(_inversion(p0, ratio, u), n_c)
 
     inputs = {"n": n, "pp": pp}

@@ -216,3 +216,34 @@ def test_sparse_multinomial_over_several_rounds_and_nested_vmap():
     )(keys.reshape(20, 20), total.reshape(20, 20))
     np.testing.assert_array_equal(np.asarray(sparse).reshape(400, 10), np.asarray(dense))
     assert np.all(np.asarray(dense).sum(axis=1) == np.asarray(total))
+
+
+@pytest.mark.parametrize("which", ["poisson", "binomial"])
+def test_each_lane_gets_its_own_sample_whichever_buffer_settles_it(which):
+    # 40960 lanes: attempt 0's squeeze rejects go down four buffers (10240, 2560, 640, 192
+    # lanes); at means near 12 the squeeze rejects far more than at the fisheries' means, so
+    # the buffers overflow and take further rounds. A lane's sample must still be its first
+    # accepted attempt: the same as in batches of 256 lanes, where one buffer runs them all.
+    lanes, half = 40960, 20480
+    words = jax.random.bits(jax.random.key(8), (lanes, 2), jnp.uint32)
+    seed0, seed1 = sampling._lane_seeds(words, jnp.arange(lanes))
+    mean = jnp.concatenate([jnp.full(half, 12.0), jnp.geomspace(10.0, 3e4, half)])
+    if which == "poisson":
+        flat, args, pmf = sampling._poisson_flat, (mean,), stats.poisson(12.0).pmf
+    else:  # Binomial(48, 1/4) has mean 12 too
+        flat, args = sampling._binomial_flat, (jnp.floor(4.0 * mean), jnp.full(lanes, 0.25))
+        pmf = stats.binom(48, 0.25).pmf
+    flat = jax.jit(flat)
+    big = np.asarray(flat(seed0, seed1, *args))
+    pieces = [slice(i, i + 256) for i in range(0, lanes, 256)]
+    small = np.concatenate(
+        [np.asarray(flat(seed0[s], seed1[s], *(a[s] for a in args))) for s in pieces]
+    )
+    # The two programs fuse the acceptance tests differently, so a proposal within float32
+    # rounding of the boundary could go either way (none does here).
+    assert np.mean(big != small) < 1e-4
+    counts = np.bincount(big[:half].astype(int))
+    expected = pmf(np.arange(len(counts))) * half
+    keep = expected > 5
+    chi2 = np.sum((counts[keep] - expected[keep]) ** 2 / expected[keep])
+    assert stats.chi2.sf(chi2, keep.sum() - 1) > 1e-4
