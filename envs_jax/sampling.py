@@ -13,9 +13,11 @@ What this module does instead, keeping the distribution exact:
   saddle-point form (``stirlerr`` and ``bd0``), which are accurate in float32 at any count.
 * **Vectorisation.** Every lane first tries the cheap squeeze of attempt 0 (about 78% accept
   there at means of hundreds and more; fewer at small means). The rest are compacted into a
-  buffer of a quarter of the lanes where the full test and further attempts run, so that the
-  expensive path costs a fraction of the batch. Each sampler is a primitive whose batching
-  rule hands the whole vmapped batch to this routine, so it works per environment in user code.
+  buffer of a quarter of the lanes for their full test and the next attempt's squeeze; the few
+  left go down to a buffer a quarter that size, and so on, so that each full test runs about
+  where it is needed and the expensive path costs a fraction of the batch. Each sampler is a
+  primitive whose batching rule hands the whole vmapped batch to this routine, so it works per
+  environment in user code.
   XLA's CPU compiler recomputes a fused elementwise value in each of its consumers, so the
   code keeps one consumer per expensive value (a -1 sentinel rather than a value and a flag)
   and stores keys once (``materialise``); see ``_rejection_driver``.
