@@ -205,7 +205,8 @@ def _rejection_driver(
     2's squeeze, and so on to a buffer of at most 256 lanes, which runs the full tests of the
     next attempts unrolled and a loop for the rare lane rejected every time. Measured on the
     2-core machine: 1.15x the fisheries step of one buffer running four full attempts on all
-    its lanes (about four times the full tests), the same samples.
+    its lanes (about four times the full tests), with the same samples up to float32 rounding
+    (the tests compile in other fusions; a proposal within rounding of the boundary may flip).
 
     Why the rounds and the buffer carry one array with -1 for "not yet accepted" rather than a
     sample and a flag: XLA's CPU compiler fuses the elementwise acceptance tests into every
