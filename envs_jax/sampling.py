@@ -221,22 +221,19 @@ def _rejection_driver(
     value = jnp.where(zero, 0.0, jnp.where(squeezed & ~small, value, -1.0))
     size = _buffer_size(lanes)
 
+    def attempt(sub, s0, s1, k_sub, j):
+        """Attempt ``j`` (squeeze, else full test) on the unsettled lanes (< 0) of a buffer."""
+        u, v = _uniform(s0, s1, 2 * j), _uniform(s0, s1, 2 * j + 1)
+        k, squeezed = propose(sub, u, v)
+        ok = squeezed | accept(sub, k, u, v)
+        return jnp.where((k_sub < 0) & ok, k, k_sub)
+
     def attempts(sub, s0, s1, k_sub, first):
-        """Full tests of attempts ``first`` .. on the unsettled lanes (< 0) of a buffer, the
-        first few unrolled (XLA's CPU while loops are slow), then a loop for the rare rest."""
+        """Attempts ``first`` .. until every lane is settled: the first few unrolled (XLA's
+        CPU while loops are slow), then a loop for the rare rest."""
         for j in range(first, first + _FULL_WIDTH_ATTEMPTS):
-            u, v = _uniform(s0, s1, 2 * j), _uniform(s0, s1, 2 * j + 1)
-            k, squeezed = propose(sub, u, v)
-            ok = squeezed | accept(sub, k, u, v)
-            k_sub = jnp.where((k_sub < 0) & ok, k, k_sub)
-
-        def body(c):
-            j, k_sub = c
-            u, v = _uniform(s0, s1, 2 * j), _uniform(s0, s1, 2 * j + 1)
-            k_new, squeezed = propose(sub, u, v)
-            ok = squeezed | accept(sub, k_new, u, v)
-            return j + 1, jnp.where((k_sub < 0) & ok, k_new, k_sub)
-
+            k_sub = attempt(sub, s0, s1, k_sub, j)
+        body = lambda c: (c[0] + 1, attempt(sub, s0, s1, c[1], c[0]))
         start = (jnp.uint32(first + _FULL_WIDTH_ATTEMPTS), k_sub)
         return jax.lax.while_loop(lambda c: jnp.any(c[1] < 0), body, start)[1]
 
