@@ -127,11 +127,20 @@ def bd0(x: jax.Array, mean: jax.Array) -> jax.Array:
 
 
 def _log1p(x: jax.Array) -> jax.Array:
-    """``log(1 + x)`` from a log and a division (Goldberg's trick, a few ulp). Not
-    ``jnp.log1p``: XLA's CPU backend calls the C library's scalar ``log1pf``, which keeps the
-    whole fused acceptance test around it scalar (measured: 6% of the fisheries step)."""
-    u = 1.0 + x
-    return jnp.where(u == 1.0, x, jnp.log(u) * (x / (u - 1.0)))
+    """``log(1 + x)`` to a few ulp, from elementwise arithmetic and one log. Not ``jnp.log1p``:
+    XLA's CPU backend calls the C library's scalar ``log1pf``, which keeps the whole fused
+    acceptance test around it scalar (measured: 6% of the fisheries step). Nor Goldberg's
+    ``log(u) x / (u - 1)``: XLA simplifies ``(1 + x) - 1`` to ``x``, which leaves the plain
+    ``log(1 + x)`` (relative error up to 1 at |x| near 1e-7). For |x| <= 1/2 it is
+    ``2 atanh(s)`` with ``s = x / (2 + x)``, |s| <= 1/3, as its odd series to s^21 (the next
+    term is below 1e-11 of the sum); beyond, ``1 + x`` rounds by less than its log's ulps."""
+    x = jnp.asarray(x, jnp.float32)
+    s = x / (2.0 + x)
+    s2 = s * s
+    series = jnp.float32(1 / 21)
+    for j in range(9, -1, -1):
+        series = jnp.float32(1 / (2 * j + 1)) + s2 * series
+    return jnp.where(jnp.abs(x) <= 0.5, 2.0 * s * series, jnp.log(1.0 + x))
 
 
 def poisson_log_pmf(k: jax.Array, lam: jax.Array) -> jax.Array:

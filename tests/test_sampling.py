@@ -137,6 +137,17 @@ def test_cos_sin_turns_match_numpy_in_float32():
     np.testing.assert_array_equal(np.abs(np.asarray(s)), [0.0, 1.0, 0.0, 1.0])
 
 
+def test_log1p_matches_float64_to_a_few_ulp():
+    # Down to 1e-12, where 1 + x rounds to 1 (XLA would also simplify (1 + x) - 1 to x), the
+    # binomial's -p up to p = 1/2, and both sides of the series' range |x| <= 1/2.
+    small = np.logspace(-12, np.log10(0.5), 2000)
+    x = np.concatenate([-small, small, -np.linspace(0.5, 0.999, 200), np.linspace(0.5, 10, 200)])
+    x = x.astype(np.float32)
+    got = np.asarray(jax.jit(sampling._log1p)(x)).astype(np.float64)
+    ref = np.log1p(x.astype(np.float64))
+    assert np.max(np.abs(got - ref) / np.abs(ref)) < 4e-7
+
+
 def test_box_muller_gives_standard_normal_pairs():
     u = sampling.uniform(jax.random.key(3), (2, 200_000))
     z1, z2 = (np.asarray(z, np.float64) for z in sampling.box_muller(u[0], u[1]))
