@@ -26,6 +26,17 @@ def _identity(x):
     return x
 
 
+def relu(x: jax.Array) -> jax.Array:
+    """``max(x, 0)``, written as a select: the same values and gradient as ``jax.nn.relu``
+    for every non-NaN input (``relu(-0.0) = +0.0`` in both), but XLA's CPU code for a maximum
+    checks each element for NaN (a compare and a blend more), which kept the (batch, 32)
+    activations of a small network in scalar code (measured: a crosswalk DQN run of three
+    vmapped seeds 1.04x faster, parameters bit-identical). A NaN becomes 0 here instead of
+    staying NaN; the learner reports non-finite parameters itself (``params_finite``).
+    """
+    return jnp.where(x > 0, x, 0.0)
+
+
 @dataclasses.dataclass(frozen=True)
 class QModel:
     """``init(key) -> params``; ``apply(params, obs, hyper) -> q (*action_shape, n_actions)``.
@@ -54,7 +65,7 @@ class MLP(nn.Module):
     @nn.compact
     def __call__(self, x):
         for width in self.features:
-            x = nn.relu(nn.Dense(width)(x))
+            x = relu(nn.Dense(width)(x))
         return x
 
 

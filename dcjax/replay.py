@@ -174,14 +174,30 @@ def sample_prioritized(
     index = row * FAN_OUT + leaf
     p = buffer.leaves[row, leaf] / total
     weights = (buffer.size.astype(jnp.float32) * p) ** (-beta)
-    weights = weights / jnp.max(weights)
-    batch = buffer.layout.unflatten(buffer.rows[index])
-    # Make the returned indices depend on the weights (a NaN weight, which cannot happen,
-    # would send its update to the padding leaf). A later priority update at these indices
-    # is then ordered after this read of the priorities; without the dependency XLA keeps a
-    # copy of the whole priority array for every update (seen in the HLO; 2x slower DQN).
+    weights = weights / jnp.max(weights) + _touch(buffer.rows, index)
+    # Make the indices depend on the weights (a NaN weight, which cannot happen, would send
+    # its update to the padding leaf). A later priority update at these indices is then
+    # ordered after this read of the priorities; without the dependency XLA keeps a copy of
+    # the whole priority array for every update (seen in the HLO; 2x slower DQN). The
+    # transitions are read after the touch above, from the cache.
     index = jnp.where(jnp.isnan(weights), buffer.capacity, index)
+    batch = buffer.layout.unflatten(buffer.rows[index])
     return index, batch, weights
+
+
+def _touch(array: jax.Array, index: jax.Array) -> jax.Array:
+    """Zeros (one per index) computed from one float in every 64-byte cache line of the rows
+    ``array[index]``: a value to add to something the gather of those rows depends on.
+
+    A prefetch. The rows of a large buffer are cache misses, and XLA's gather copies one row
+    after the other, so the processor waits for a few rows' misses at a time; this small
+    gather of a dozen floats per row has all the rows' misses in flight at once, and the
+    real gather then reads from the cache (measured: one crosswalk DQN run of three vmapped
+    seeds 1.05-1.07x faster, parameters bit-identical). ``0 * x`` is 0 for every finite x.
+    """
+    width = array.shape[1]
+    cols = jnp.asarray(sorted(set(range(0, width, 16)) | {width - 1}))
+    return 0.0 * jnp.sum(array[index[:, None], cols[None, :]], axis=1)
 
 
 def update_priorities(
