@@ -28,11 +28,13 @@ def _identity(x):
 
 def relu(x: jax.Array) -> jax.Array:
     """``max(x, 0)``, written as a select: the same values and gradient as ``jax.nn.relu``
-    for every non-NaN input (``relu(-0.0) = +0.0`` in both), but XLA's CPU code for a maximum
-    checks each element for NaN (a compare and a blend more), which kept the (batch, 32)
-    activations of a small network in scalar code (measured: a crosswalk DQN run of three
-    vmapped seeds 1.04x faster, parameters bit-identical). A NaN becomes 0 here instead of
-    staying NaN; the learner reports non-finite parameters itself (``params_finite``).
+    for every non-NaN input (``relu(-0.0) = +0.0`` in both; tested). XLA's CPU code for the
+    maximum checks each element for NaN (a compare and a blend more, even with
+    ``--xla_cpu_enable_fast_min_max``), which kept the (batch, 32) activations of a small
+    network in scalar code; the select is vectorised (read in the JIT code). Measured, in
+    turns in one process: three vmapped crosswalk DQN runs on one thread 1.04x faster, with
+    bit-identical parameters. A NaN becomes 0 here instead of staying NaN; the learner
+    reports non-finite parameters itself (``params_finite``).
     """
     return jnp.where(x > 0, x, 0.0)
 

@@ -24,7 +24,7 @@ from tests_helpers import (
 )
 
 from dcjax import checkpoint, dqn, sweep
-from dcjax.networks import QNetwork, dueling, mlp_qmodel
+from dcjax.networks import QNetwork, dueling, mlp_qmodel, relu
 
 # --------------------------------------------------------------------------------------------
 # Hand-computed pieces
@@ -61,6 +61,17 @@ def test_dueling_aggregation_by_hand():
     assert float(jnp.mean(out)) == pytest.approx(float(value[0]), abs=1e-6)
     heads = QNetwork(hidden=(8,), n_actions=4, heads=(3,)).init(jax.random.key(0), jnp.ones(5))
     assert QNetwork(hidden=(8,), n_actions=4, heads=(3,)).apply(heads, jnp.ones(5)).shape == (3, 4)
+
+
+def test_relu_is_jax_relu_in_values_and_gradient():
+    """The networks' select-based ReLU: jax.nn.relu's values (the sign of zero included) and
+    gradient for every non-NaN input."""
+    x = jnp.array([-jnp.inf, -3.0, -1e-38, -0.0, 0.0, 1e-38, 2.5, jnp.inf], jnp.float32)
+    ours, theirs = np.asarray(jax.jit(relu)(x)), np.asarray(jax.jit(jax.nn.relu)(x))
+    np.testing.assert_array_equal(ours, theirs)
+    np.testing.assert_array_equal(np.signbit(ours), np.signbit(theirs))
+    grad = lambda f: np.asarray(jax.jit(jax.vmap(jax.grad(f)))(x))
+    np.testing.assert_array_equal(grad(relu), grad(jax.nn.relu))
 
 
 def test_select_and_epsilon_schedule():
