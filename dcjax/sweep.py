@@ -163,8 +163,9 @@ def use_cpu_cores(
     two devices need two threads (with one, they take turns). A ``map`` sweep of R runs shares
     the pool among R programs: one thread per run measured fastest (five crosswalk runs, 90.2k
     samples/s against 71.8k with two threads and 68.6k with eight). XLA splits large reductions by
-    thread count, so results differ in the last bits between thread settings (as they do
-    between ``vmap`` widths); a given setting always gives the same results.
+    thread count, so results differ in the last bits between thread settings (as ``vmap``
+    results do between one run per device and several); a given setting always gives the
+    same results.
 
     It also makes JAX unroll its random-bit generator on the CPU (:func:`unroll_threefry_on_cpu`:
     the same bits, faster).
@@ -373,10 +374,14 @@ def place(tree, mesh: Mesh | None):
 def program(fn, num_runs: int, donate: bool = False):
     """Jit ``fn`` (a function of per-run arguments) over a leading runs axis, vectorised.
 
-    With several devices the runs axis is split across them (``shard_map``). XLA's
-    vectorised kernels depend on the batch width, so results agree with a run alone only up
-    to float rounding (measured: 1e-7 after one chunk, growing through training). The
-    ``map`` mode does not use this: see :class:`Executor`.
+    With several devices the runs axis is split across them (``shard_map``). A run's result
+    agrees with the same run alone (``map``) only up to float rounding (measured: 1e-7 after
+    one chunk, growing through training), but it is the same whatever the number of runs per
+    device from two up, and wherever the run sits among them (measured for widths 2 to 5: the
+    crosswalk and single-boat fisheries DQNs, the tests' small MDP; ``tests/test_dqn.py``):
+    adding seeds to a sweep, or spreading it over more devices, leaves every run's result as
+    it was as long as no device is left with a single run, which rounds differently again.
+    The ``map`` mode does not use this: see :class:`Executor`.
 
     Cached: the same ``fn`` (e.g. one trainer's ``chunk``) is compiled once per shape, however
     many sweeps run it.
@@ -447,7 +452,8 @@ class Executor:
       runs: see the README (this replaced a ``lax.map`` over the runs inside one program,
       which copied every run's 286 MB replay buffer in and out of the loop at every chunk).
     * ``mode="vmap"``: the runs vectorised in one program, split over the devices
-      (:func:`program`); results depend on the vector width in the last bits.
+      (:func:`program`); results differ from ``map``'s in the last bits, and are the same
+      in any sweep that puts two or more runs on every device.
 
     ``spread`` puts a tree with a leading runs axis into the executor's form (a list of
     per-run trees for ``map``, arrays split over the devices for ``vmap``), ``gather`` brings

@@ -179,6 +179,20 @@ def test_seeds_differ_and_a_run_is_the_same_alone_or_in_a_sweep():
     assert not np.array_equal(np.asarray(state2.params)[0], np.asarray(state2.params)[1])
 
 
+def test_a_vmapped_run_is_the_same_in_any_sweep_of_two_or_more_runs():
+    # In vmap mode a seed's result does not depend on how many runs share its device (from
+    # two up) or on its place among them: adding seeds to a sweep leaves the others' results
+    # as they were. (One run per device rounds differently, like neither mode; not pinned.)
+    trainer = _small_trainer(total=2000, chunk=2000)
+    hp = dqn.HParams(lr=1e-3, exploration_fraction=0.2, eps_end=0.05)
+    pair, _ = sweep.train(trainer, sweep.run_keys([0, 1]), sweep.stack([hp] * 2), mode="vmap")
+    triple, _ = sweep.train(trainer, sweep.run_keys([2, 1, 0]), sweep.stack([hp] * 3), mode="vmap")
+    pair, triple = np.asarray(pair.params), np.asarray(triple.params)
+    np.testing.assert_array_equal(pair[0], triple[2])
+    np.testing.assert_array_equal(pair[1], triple[1])
+    assert not np.array_equal(triple[0], triple[1])
+
+
 def test_chunked_run_equals_one_program_and_resumes_identically(tmp_path):
     trainer = _small_trainer(total=6000, chunk=2000)
     seeds, hp, settings = sweep.grid(dqn.HParams(lr=1e-3), 2)
