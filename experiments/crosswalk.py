@@ -33,7 +33,7 @@ import numpy as np
 from tqdm import tqdm
 
 from dcjax import dqn, sweep
-from dcjax.evaluate import EvalResult, fixed_policy, make_evaluator, record_episode
+from dcjax.evaluate import EvalResult, fixed_policy, make_evaluator, record_episode, switch_policy
 from dcjax.networks import mlp_qmodel
 from envs_jax import crosswalk as cw
 from envs_jax import render
@@ -82,11 +82,19 @@ def baselines(episodes: int, out: Path, seed: int = 0) -> dict:
     names = policy_names(cw.train())
     results: dict = {name: {} for name in names}
     t0 = time.perf_counter()
+    # One compiled evaluator per configuration, switching between the policies by index: two
+    # compilations instead of one per policy and configuration.
+    placeholders = (None,) * len(names)
+    runs = {}
+    for config, make_params in CONFIGS.items():
+        params = make_params()
+        policy = switch_policy(*(make_policy(name, params) for name in names))
+        runs[config] = make_evaluator(env, params, policy, episodes, params.max_steps)
     jobs = [(name, config) for name in names for config in CONFIGS]
     for i, (name, config) in enumerate(tqdm(jobs, desc="crosswalk baselines")):
-        params = CONFIGS[config]()
-        run = make_evaluator(env, params, make_policy(name, params), episodes, params.max_steps)
-        results[name][config] = crossing_metrics(run(jax.random.fold_in(key, i)), params)
+        theta = (jnp.int32(names.index(name)), placeholders)
+        result = runs[config](jax.random.fold_in(key, i), theta)
+        results[name][config] = crossing_metrics(result, CONFIGS[config]())
     payload = {
         **results,
         "settings": {
