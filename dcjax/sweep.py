@@ -377,8 +377,9 @@ def program(fn, num_runs: int, donate: bool = False):
     With several devices the runs axis is split across them (``shard_map``). A run's result
     agrees with the same run alone (``map``) only up to float rounding (measured: 1e-7 after
     one chunk, growing through training), but it is the same whatever the number of runs per
-    device from two up, and wherever the run sits among them (measured for widths 2 to 5: the
-    crosswalk and single-boat fisheries DQNs, the tests' small MDP; ``tests/test_dqn.py``):
+    device from two up, and wherever the run sits among them (measured for widths 2 to 10: the
+    crosswalk and single-boat fisheries DQNs, the tests' small MDP, ``tests/test_dqn.py``; F2's
+    quick preset on one device and on two):
     adding seeds to a sweep, or spreading it over more devices, leaves every run's result as
     it was as long as no device is left with a single run, which rounds differently again.
     The ``map`` mode does not use this: see :class:`Executor`.
