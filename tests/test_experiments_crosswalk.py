@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import json
 
+import jax
 import pytest
 from PIL import Image
 
+from dcjax.evaluate import make_evaluator
 from experiments import crosswalk as exp
 
 
@@ -28,6 +30,14 @@ def test_baselines_command(tmp_path):
     rule = payload["rule_based"]["eval"]
     assert rule["crash"] < 0.05 and rule["success"] > 0.9  # it brakes for what it sees
     assert payload["settings"]["episodes"] == 200
+    # The command scores all policies with one evaluator per configuration (a switch on the
+    # policy index): the rule-based controller's row is what its own evaluator gives.
+    params = exp.CONFIGS["eval"]()
+    alone = make_evaluator(
+        exp.cw.Crosswalk(), params, exp.make_policy("rule_based", params), 200, params.max_steps
+    )
+    job = 2 * names.index("rule_based") + list(exp.CONFIGS).index("eval")
+    assert exp.crossing_metrics(alone(jax.random.fold_in(jax.random.key(0), job)), params) == rule
 
 
 def test_render_command(tmp_path):
