@@ -379,9 +379,9 @@ def program(fn, num_runs: int, donate: bool = False):
     one chunk, growing through training), but it is the same whatever the number of runs per
     device from two up, and wherever the run sits among them (measured for widths 2 to 10: the
     crosswalk and single-boat fisheries DQNs, the tests' small MDP, ``tests/test_dqn.py``; F2's
-    quick preset on one device and on two):
-    adding seeds to a sweep, or spreading it over more devices, leaves every run's result as
-    it was as long as no device is left with a single run, which rounds differently again.
+    quick preset on one device and on two): adding seeds to a sweep, or spreading it over more
+    devices, leaves every run's result as it was as long as no device is left with a single
+    run, which rounds differently again.
     The ``map`` mode does not use this: see :class:`Executor`.
 
     Cached: the same ``fn`` (e.g. one trainer's ``chunk``) is compiled once per shape, however

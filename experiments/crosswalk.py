@@ -85,16 +85,16 @@ def baselines(episodes: int, out: Path, seed: int = 0) -> dict:
     # One compiled evaluator per configuration, switching between the policies by index: two
     # compilations instead of one per policy and configuration.
     placeholders = (None,) * len(names)
-    runs = {}
+    evaluators = {}
     for config, make_params in CONFIGS.items():
         params = make_params()
         policy = switch_policy(*(make_policy(name, params) for name in names))
-        runs[config] = make_evaluator(env, params, policy, episodes, params.max_steps)
-    jobs = [(name, config) for name in names for config in CONFIGS]
-    for i, (name, config) in enumerate(tqdm(jobs, desc="crosswalk baselines")):
-        theta = (jnp.int32(names.index(name)), placeholders)
-        result = runs[config](jax.random.fold_in(key, i), theta)
-        results[name][config] = crossing_metrics(result, CONFIGS[config]())
+        evaluators[config] = params, make_evaluator(env, params, policy, episodes, params.max_steps)
+    jobs = [(p, config) for p in range(len(names)) for config in CONFIGS]
+    for i, (p, config) in enumerate(tqdm(jobs, desc="crosswalk baselines")):
+        params, run = evaluators[config]
+        result = run(jax.random.fold_in(key, i), (jnp.int32(p), placeholders))
+        results[names[p]][config] = crossing_metrics(result, params)
     payload = {
         **results,
         "settings": {

@@ -36,7 +36,7 @@ def test_baselines_command(tmp_path):
     alone = make_evaluator(
         exp.cw.Crosswalk(), params, exp.make_policy("rule_based", params), 200, params.max_steps
     )
-    job = 2 * names.index("rule_based") + list(exp.CONFIGS).index("eval")
+    job = len(exp.CONFIGS) * names.index("rule_based") + list(exp.CONFIGS).index("eval")
     assert exp.crossing_metrics(alone(jax.random.fold_in(jax.random.key(0), job)), params) == rule
 
 
