@@ -102,8 +102,10 @@ F1_FILES = ("fisheries.json", "fisheries.png", "reproduce.json")
 def reproduced(tmp_path_factory):
     """Run A is killed once F1 has finished and F2 is under way, then started again. Run B
     starts from a copy of A's finished F1 (its results, networks and stage log, nothing of F2)
-    and is never interrupted: so A resumed mid-F2 must give B's report. A's restart and B run
-    side by side (each compiles on its own core) and share one compile cache."""
+    and is never interrupted: so A resumed mid-F2 must give B's report. B runs before A's
+    restart, not beside it: the runs share one compile cache, so A's restart finds F2's and
+    F5's programs compiled (side by side, both compiled them: the fixture took 244 s alone and
+    318 s in the suite, against 223 s and 296 s one after the other, the same day)."""
     cache = tmp_path_factory.mktemp("cache")
     a, b = tmp_path_factory.mktemp("interrupted"), tmp_path_factory.mktemp("uninterrupted")
     args = lambda out: [*TINY, "--out", str(out), "--compile-cache", str(cache)]
@@ -137,9 +139,8 @@ def reproduced(tmp_path_factory):
         shutil.copy2(path, b / "checkpoints" / path.name)
     stages = json.loads((b / "reproduce.json").read_text())["stages"]
     assert stages["f1"]["done"] and not stages.get("f2", {}).get("done", False)
-    proc_a, proc_b = start(a), start(b)
-    for proc, index in ((proc_a, 1), (proc_b, 2)):
-        assert proc.wait(timeout=900) == 0, tail(index)
+    for index, out in ((1, b), (2, a)):
+        assert start(out).wait(timeout=900) == 0, tail(index)
     for log in logs:
         log.close()
     return a, b, killed
