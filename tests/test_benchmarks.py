@@ -46,7 +46,7 @@ def test_env_benchmark_refuses_an_unknown_variant(tmp_path, capsys):
     "args, message",
     [
         (["--chunk", "1000"], "--chunk 1000"),  # not a multiple of the 16 environments
-        (["--wide-num-envs", "48"], "--wide-num-envs 48"),  # 20000 samples are not 48s
+        (["--wide-num-envs", "48"], "--wide-num-envs 48"),  # 20000 is no multiple of 48
         (["--num-envs", "0"], "a positive integer"),
         (["--repeats", "two"], "a positive integer"),
     ],

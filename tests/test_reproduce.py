@@ -115,13 +115,13 @@ def reproduced(tmp_path_factory):
         logs.append(open(out / f"log{len(logs)}.txt", "w"))  # noqa: SIM115
         return subprocess.Popen(args(out), stdout=subprocess.DEVNULL, stderr=logs[-1])
 
-    def tail(proc_index):
-        return Path(logs[proc_index].name).read_text()[-3000:]
+    def tail():  # of the log of the run started last
+        return Path(logs[-1].name).read_text()[-3000:]
 
     proc_a = start(a)
     deadline = time.monotonic() + 900
     while not (a / "pareto.json").exists():  # written after F2's first finished sweep
-        assert proc_a.poll() is None, tail(0)
+        assert proc_a.poll() is None, tail()
         assert time.monotonic() < deadline, "reproduce did not reach F2"
         time.sleep(0.1)
     proc_a.kill()
@@ -139,8 +139,8 @@ def reproduced(tmp_path_factory):
         shutil.copy2(path, b / "checkpoints" / path.name)
     stages = json.loads((b / "reproduce.json").read_text())["stages"]
     assert stages["f1"]["done"] and not stages.get("f2", {}).get("done", False)
-    for index, out in ((1, b), (2, a)):
-        assert start(out).wait(timeout=900) == 0, tail(index)
+    for out in (b, a):
+        assert start(out).wait(timeout=900) == 0, tail()
     for log in logs:
         log.close()
     return a, b, killed
