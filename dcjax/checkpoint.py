@@ -4,11 +4,13 @@ A checkpoint is one ``.npz`` file: every leaf under its tree path, plus a JSON r
 configuration and of each leaf's shape and dtype. Restoring checks the stored leaves against a
 template (the structure the caller expects) and says exactly what differs, so loading a network
 into the wrong architecture fails with a readable message instead of a shape error deep in jit.
-Files are written atomically (temporary file, then rename).
+Files are written atomically (temporary file, then rename): :func:`atomic_file`, which the
+metrics CSVs and the experiments' JSON use as well.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import tempfile
@@ -38,10 +40,48 @@ def _signature(leaf) -> tuple[list[int], str]:
     return list(np.shape(leaf)), str(np.dtype(getattr(leaf, "dtype", np.asarray(leaf).dtype)))
 
 
+def _umask() -> int:
+    """The process's umask, read without changing it where Linux says it (``os.umask`` can only
+    be read by setting it, which would race with any thread creating a file meanwhile)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+@contextlib.contextmanager
+def atomic_file(path: Path | str, mode: str = "wb"):
+    """Open a temporary file beside ``path`` for writing; once the block ends without an
+    exception it replaces ``path``, so a reader (or a resumed run) never sees half a file.
+
+    The file gets the permissions ``open`` would give it (0666 less the umask): the temporary
+    file's own are 0600, and results written with them could not be read by anyone else
+    sharing the results directory. If the block raises (a full disk, Ctrl-C in the middle
+    of a checkpoint of several GB), the temporary file is removed and ``path`` is left as it
+    was."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, mode) as f:
+            yield f
+        os.chmod(tmp, 0o666 & ~_umask())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
 def save(path: Path | str, tree: Any, config: dict | None = None) -> Path:
     """Write ``tree`` (any pytree of arrays, PRNG keys included) and ``config`` to ``path``."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
     arrays, record = {}, []
     for i, (p, leaf) in enumerate(leaves):
@@ -51,10 +91,8 @@ def save(path: Path | str, tree: Any, config: dict | None = None) -> Path:
         record.append({"path": _path_name(p), "shape": shape, "dtype": dtype, "key": key_impl})
     meta = {"config": config or {}, "leaves": record}
     arrays[_META] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "wb") as f:
+    with atomic_file(path) as f:
         np.savez(f, **arrays)
-    os.replace(tmp, path)
     return path
 
 

@@ -25,7 +25,6 @@ import functools
 import io
 import itertools
 import os
-import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -623,11 +622,8 @@ def _write_csv(path: Path, metrics: dict, settings: list[dict]) -> None:
                     *(f"{float(metrics[n][r, c]):.6g}" for n in names),
                 ]
             )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
+    with checkpoint.atomic_file(path, "w") as f:
         f.write(buf.getvalue())
-    os.replace(tmp, path)
 
 
 def _stack(history: dict[str, list]) -> dict[str, np.ndarray]:
@@ -660,6 +656,9 @@ def _warn_diverged(history: dict[str, list], warned: set[int], chunk: int) -> No
         )
 
 
+_now = time.perf_counter  # the clock of the checkpoint schedule (a seam for its test)
+
+
 def run(
     trainer: Trainer,
     keys: jax.Array,
@@ -668,7 +667,8 @@ def run(
     settings: list[dict] | None = None,
     csv_path: Path | None = None,
     checkpoint_path: Path | None = None,
-    checkpoint_every: int = 1,
+    checkpoint_every: int | None = None,
+    checkpoint_seconds: float = 60.0,
     stop_after: int | None = None,
     progress: bool = True,
     desc: str = "training",
@@ -681,14 +681,34 @@ def run(
     ``HParams.schedule_samples`` set to match, runs of several budgets share one program).
     ``stop_after``: return after this many chunks in total (for tests of interruption).
     Results are bit-identical to :func:`train` and to an uninterrupted run.
+
+    The whole training state (replay buffers included: 286 MB per crosswalk DQN run) is saved
+    to ``checkpoint_path`` after the last chunk and, on the way, after every
+    ``checkpoint_every`` chunks, or by default (None) after the first chunk that ends at least
+    ``checkpoint_seconds`` after the previous save, and at least nine times the previous
+    save's own duration, so that saving never takes more than a tenth of the time (ten
+    crosswalk DQN runs took 5-8 s to save, about as long as a chunk of their training).
+    Where it is saved changes no result.
     """
     num_runs = _num_runs(keys, hparams)
     settings = settings or [{} for _ in range(num_runs)]
     if len(settings) != num_runs:
         raise ValueError(f"{len(settings)} settings for {num_runs} runs")
     hparams.check()
-    if not isinstance(checkpoint_every, int) or checkpoint_every < 1:
-        raise ValueError(f"invalid checkpoint_every={checkpoint_every!r}: needs an int >= 1")
+    if checkpoint_every is not None and (
+        not isinstance(checkpoint_every, int)
+        or isinstance(checkpoint_every, bool)
+        or checkpoint_every < 1
+    ):
+        raise ValueError(
+            f"invalid checkpoint_every={checkpoint_every!r}: needs an int >= 1 or None"
+        )
+    if (
+        not isinstance(checkpoint_seconds, int | float)
+        or isinstance(checkpoint_seconds, bool)
+        or not checkpoint_seconds >= 0  # NaN fails too
+    ):
+        raise ValueError(f"invalid checkpoint_seconds={checkpoint_seconds!r}: needs a number >= 0")
     if stop_after is not None and (not isinstance(stop_after, int) or stop_after < 0):
         raise ValueError(f"invalid stop_after={stop_after!r}: needs an int >= 0 or None")
     # The chunk program donates the state: XLA updates the replay buffers in place.
@@ -714,6 +734,7 @@ def run(
     end = total if stop_after is None else min(total, stop_after)
     bar = tqdm(total=total, initial=start, desc=desc, unit="chunk", disable=not progress)
     diverged: set[int] = set()
+    last_save, save_s = _now(), 0.0
     for c in range(start, end):
         state, metrics = ex.chunk(state, hparams)
         for k, v in metrics.items():
@@ -731,7 +752,14 @@ def run(
             step = int(np.mean(history["samples"][-1]))
             for k in metrics:
                 writer.add_scalar(k, float(np.mean(history[k][-1])), step)
-        if checkpoint_path is not None and ((c + 1) % checkpoint_every == 0 or c + 1 == end):
+        since = _now() - last_save
+        due = c + 1 == end or (
+            (c + 1) % checkpoint_every == 0
+            if checkpoint_every is not None
+            else since >= max(checkpoint_seconds, 9 * save_s)
+        )
+        if checkpoint_path is not None and due:
+            t_save = _now()
             checkpoint.save(
                 checkpoint_path,
                 ex.gather(state),
@@ -740,6 +768,8 @@ def run(
                     "metrics": {k: [v.tolist() for v in vs] for k, vs in history.items()},
                 },
             )
+            last_save = _now()
+            save_s = last_save - t_save
     bar.close()
     stacked = _stack(history)
     return SweepResult(

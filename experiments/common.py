@@ -6,23 +6,19 @@ import argparse
 import json
 import os
 import platform
-import tempfile
 from pathlib import Path
 
 import jax
 import numpy as np
 
-from dcjax import sweep
+from dcjax import checkpoint, sweep
 
 
 def write_json(path: Path, payload: dict) -> None:
     """Write ``payload`` atomically: a reader never sees a half-written results file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
+    with checkpoint.atomic_file(path, "w") as f:
         json.dump(payload, f, indent=2, sort_keys=False)
         f.write("\n")
-    os.replace(tmp, path)
 
 
 def _int_at_least(text: str, low: int, what: str) -> int:

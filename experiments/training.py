@@ -21,13 +21,14 @@ def run_sweep(
     out: Path,
     name: str,
     resume_state: bool = True,
-    checkpoint_every: int = 5,
+    checkpoint_every: int | None = None,
     mode: str = "map",
     num_chunks: int | None = None,
 ) -> sweep.SweepResult:
     """Train all runs; metrics stream to ``out/<name>_metrics.csv``; the whole training
-    state is checkpointed every ``checkpoint_every`` chunks to ``out/<name>_state.npz``
-    (removed at the end), so an interrupted command resumes where it stopped."""
+    state is checkpointed to ``out/<name>_state.npz`` (removed at the end) every
+    ``checkpoint_every`` chunks, by default about once a minute (:func:`dcjax.sweep.run`), so
+    an interrupted command resumes where it stopped."""
     state_path = out / f"{name}_state.npz" if resume_state else None
     result = sweep.run(
         trainer,

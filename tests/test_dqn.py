@@ -124,6 +124,11 @@ def test_sweep_arguments_are_checked():
     keys, hp = sweep.run_keys([0]), sweep.stack([dqn.HParams(lr=1e-3)])
     with pytest.raises(ValueError, match="checkpoint_every=0"):
         sweep.run(trainer, keys, hp, checkpoint_every=0, progress=False)
+    with pytest.raises(ValueError, match="checkpoint_every=True"):
+        sweep.run(trainer, keys, hp, checkpoint_every=True, progress=False)
+    for bad in (-1.0, float("nan"), "60"):
+        with pytest.raises(ValueError, match="checkpoint_seconds="):
+            sweep.run(trainer, keys, hp, checkpoint_seconds=bad, progress=False)
     with pytest.raises(ValueError, match="stop_after=-1"):
         sweep.run(trainer, keys, hp, stop_after=-1, progress=False)
     with pytest.raises(ValueError, match="at least one seed"):
@@ -264,6 +269,63 @@ def test_chunked_run_equals_one_program_and_resumes_identically(tmp_path):
     np.testing.assert_allclose(resumed.metrics["eval_score"], whole_metrics["eval_score"])
     lines = log.read_text().splitlines()
     assert len(lines) == 1 + 2 * 3 and lines[0].startswith("run,seed,chunk,")
+
+
+def test_state_checkpoints_come_by_chunks_or_by_time(tmp_path, monkeypatch):
+    trainer = _small_trainer(total=8000, chunk=2000)  # four chunks
+    keys, hp = sweep.run_keys([0]), sweep.stack([dqn.HParams(lr=1e-3)])
+    clock = [0.0]  # seconds that training (and saving) take, as the schedule sees them
+    took = {"chunk": 0.0, "save": 0.0}
+    saved: list[int] = []
+    real_save, real_chunk = checkpoint.save, sweep.Executor.chunk
+
+    def timed_save(path, tree, config=None):
+        saved.append(config["chunk"])
+        clock[0] += took["save"]
+        return real_save(path, tree, config)
+
+    def timed_chunk(self, state, hparams):
+        clock[0] += took["chunk"]
+        return real_chunk(self, state, hparams)
+
+    monkeypatch.setattr(checkpoint, "save", timed_save)
+    monkeypatch.setattr(sweep.Executor, "chunk", timed_chunk)
+    monkeypatch.setattr(sweep, "_now", lambda: clock[0])
+    for kwargs, chunk_s, save_s, chunks in (
+        ({"checkpoint_every": 3}, 100.0, 0.0, [3, 4]),
+        ({}, 1.0, 0.0, [4]),  # the default, once a minute, and after the last chunk
+        ({}, 70.0, 0.0, [1, 2, 3, 4]),
+        ({}, 40.0, 0.0, [2, 4]),
+        ({}, 70.0, 10.0, [1, 3, 4]),  # saving took 10 s: the next one waits 90 s
+        ({"checkpoint_seconds": 0.0, "stop_after": 2}, 1.0, 0.0, [1, 2]),
+    ):
+        took.update(chunk=chunk_s, save=save_s)
+        saved.clear()
+        ck = tmp_path / f"ck_{chunk_s}_{save_s}_{sorted(kwargs)}.npz"
+        sweep.run(trainer, keys, hp, checkpoint_path=ck, progress=False, **kwargs)
+        assert saved == chunks, (kwargs, chunk_s, save_s)
+        assert [p.name for p in tmp_path.iterdir() if p.suffix == ".tmp"] == []
+
+
+def test_results_files_are_written_whole_with_the_umasks_permissions(tmp_path):
+    from experiments.common import write_json
+
+    old = os.umask(0o027)
+    try:
+        checkpoint.save(tmp_path / "ck.npz", {"w": jnp.ones(3)}, {"a": 1})
+        write_json(tmp_path / "r.json", {"a": 1})
+        sweep._write_csv(tmp_path / "m.csv", {"loss": np.ones((1, 2))}, [{}])
+    finally:
+        os.umask(old)
+    for name in ("ck.npz", "r.json", "m.csv"):  # mkstemp's own would be 0o600
+        assert (tmp_path / name).stat().st_mode & 0o777 == 0o640, name
+    # Interrupted in the middle (a full disk, Ctrl-C): the old file stays, no temporary file.
+    with pytest.raises(KeyboardInterrupt):
+        with checkpoint.atomic_file(tmp_path / "r.json", "w") as f:
+            f.write("{half")
+            raise KeyboardInterrupt
+    assert (tmp_path / "r.json").read_text() == '{\n  "a": 1\n}\n'
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ck.npz", "m.csv", "r.json"]
 
 
 @pytest.mark.parametrize("mode", sweep.MODES)
