@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import math
 import time
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -27,7 +26,7 @@ from jax.sharding import PartitionSpec as P
 from dcjax.evaluate import action_shape
 from envs_jax import crosswalk, fisheries, sampling
 from envs_jax.core import Environment
-from experiments.common import machine, positive_int, use_all_cores, write_json
+from experiments.common import machine, out_dir, positive_int, use_all_cores, write_json
 
 
 def jax_throughput(env: Environment, params, num_envs: int, steps: int, repeats: int) -> dict:
@@ -199,7 +198,7 @@ def main(argv=None) -> None:
         prog="python -m benchmarks.env_throughput", description=__doc__
     )
     parser.add_argument("--env", choices=sorted(ENVS), default="fisheries")
-    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--out", type=out_dir, required=True)
     parser.add_argument("--envs", type=positive_int, nargs="+", default=[1, 64, 1024, 4096])
     parser.add_argument(
         "--variants", nargs="+", help="fisheries: exact normal; crosswalk: train eval (default all)"

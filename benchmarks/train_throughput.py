@@ -44,7 +44,7 @@ from dcjax.networks import mlp_qmodel
 from envs_jax import crosswalk as cw
 from envs_jax.fisheries import Fisheries, single_boat
 from envs_jax.wrappers import KMarkov
-from experiments.common import machine, positive_int, use_all_cores, write_json
+from experiments.common import machine, out_dir, positive_int, use_all_cores, write_json
 
 
 def _time_settings(settings, repeats: int) -> list[dict]:
@@ -209,7 +209,7 @@ def main(argv=None) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--out", type=out_dir, required=True)
     parser.add_argument("--num-envs", type=positive_int, default=16, help="as the commands")
     parser.add_argument(
         "--wide-num-envs",

@@ -102,6 +102,8 @@ def _load(path: Path, arrays: bool) -> tuple[dict, list[np.ndarray]]:
     (truncated, another program's ``.npz``, not an archive at all)."""
     if not path.exists():
         raise FileNotFoundError(f"no checkpoint at {path}")
+    if path.is_dir():
+        raise ValueError(f"{path} is a directory, not a dcjax checkpoint (a .npz file)")
     with open(path, "rb") as f:
         if f.read(4) != b"PK\x03\x04":  # np.load takes anything else for a pickle, and says so
             raise ValueError(f"{path} is not a readable dcjax checkpoint (not an .npz archive)")

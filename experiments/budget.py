@@ -37,7 +37,7 @@ from dcjax import checkpoint, sweep  # noqa: E402
 from dcjax.networks import zero_params  # noqa: E402
 from envs_jax import crosswalk as cw  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
-from experiments.common import machine, mean_stderr, use_all_cores, write_json  # noqa: E402
+from experiments.common import machine, mean_stderr, out_dir, use_all_cores, write_json  # noqa: E402
 from experiments.crosswalk import time_to_cross  # noqa: E402
 from experiments.training import run_sweep, save_policies  # noqa: E402
 
@@ -325,7 +325,7 @@ def main(argv=None) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--out", type=out_dir, required=True)
     parser.add_argument("--quick", action="store_true", help="the quick preset (minutes)")
     args = parser.parse_args(argv)
     payload = run(args.out, "quick" if args.quick else "full")

@@ -49,6 +49,22 @@ def positive_float(text: str) -> float:
     return value
 
 
+def out_dir(text: str) -> Path:
+    """An ``--out`` folder: refused at once if it names a file or a place this process cannot
+    write, rather than with a traceback once the work is done (it is created when needed)."""
+    path = Path(text)
+    if path.exists() and not path.is_dir():
+        raise argparse.ArgumentTypeError(f"{path} is a file, not a folder")
+    parent = path
+    while not parent.exists():  # the nearest existing folder, where mkdir will start
+        parent = parent.parent
+    if not parent.is_dir():
+        raise argparse.ArgumentTypeError(f"{path} cannot be created: {parent} is a file")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise argparse.ArgumentTypeError(f"{path}: no permission to write in {parent}")
+    return path
+
+
 def mean_stderr(values) -> dict:
     """``{"mean", "stderr"}`` of values (over seeds): the standard error uses ddof = 1 and is
     0 for a single value; the mean is None for no values."""

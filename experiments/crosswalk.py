@@ -39,7 +39,14 @@ from dcjax.networks import mlp_qmodel
 from envs_jax import crosswalk as cw
 from envs_jax import render
 from envs_jax.wrappers import KMarkov
-from experiments.common import machine, mean_stderr, positive_int, use_all_cores, write_json
+from experiments.common import (
+    machine,
+    mean_stderr,
+    out_dir,
+    positive_int,
+    use_all_cores,
+    write_json,
+)
 from experiments.training import run_sweep, save_policies
 
 CONFIGS = {"train": cw.train, "eval": cw.evaluation}
@@ -293,7 +300,7 @@ def main(argv=None) -> None:
     p = sub.add_parser("baselines", help="fixed-acceleration and rule-based policies")
     p.add_argument("--episodes", type=positive_int, default=2000)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--out", type=out_dir, required=True)
     p = sub.add_parser("render", help="PNG strip and GIF of one episode")
     p.add_argument("--policy", default="rule_based", help="rule_based or accel_<a>, e.g. accel_-2")
     p.add_argument("--checkpoint", type=Path, default=None, help="a saved network instead")
@@ -305,7 +312,7 @@ def main(argv=None) -> None:
     )
     p.add_argument("--config", choices=sorted(CONFIGS), default="eval")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--out", type=out_dir, required=True)
     p = sub.add_parser("evaluate", help="a saved network on the evaluation configuration")
     p.add_argument("--checkpoint", type=Path, required=True)
     p.add_argument("--episodes", type=positive_int, default=1000)
@@ -321,7 +328,7 @@ def main(argv=None) -> None:
         default=None,
         help="samples between evaluations, a divisor of --budget (default: 20000)",
     )
-    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--out", type=out_dir, required=True)
     args = parser.parse_args(argv)
 
     if args.command == "single":

@@ -36,7 +36,7 @@ from dcjax import checkpoint, dqn, sweep  # noqa: E402
 from dcjax.networks import zero_params  # noqa: E402
 from envs_jax import crosswalk as cw  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
-from experiments.common import machine, positive_int, use_all_cores, write_json  # noqa: E402
+from experiments.common import machine, out_dir, positive_int, use_all_cores, write_json  # noqa: E402
 from experiments.crosswalk import time_to_cross  # noqa: E402
 from experiments.training import run_sweep, save_policies  # noqa: E402
 
@@ -406,7 +406,7 @@ def main(argv=None) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--out", type=out_dir, required=True)
     parser.add_argument("--quick", action="store_true", help="the quick preset (minutes)")
     parser.add_argument("--configs", type=positive_int, default=None, help="sampled schedules")
     args = parser.parse_args(argv)

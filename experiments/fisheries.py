@@ -39,6 +39,7 @@ from envs_jax.fisheries import Fisheries, multi_boat, single_boat
 from experiments.common import (
     machine,
     mean_stderr,
+    out_dir,
     positive_float,
     positive_int,
     use_all_cores,
@@ -247,7 +248,7 @@ def main(argv=None) -> None:
     b = sub.add_parser("baselines", help="fixed/random baselines and the DP optima")
     b.add_argument("--episodes", type=positive_int, default=100)
     b.add_argument("--seed", type=int, default=0)
-    b.add_argument("--out", type=Path, required=True)
+    b.add_argument("--out", type=out_dir, required=True)
     b.add_argument(
         "--grids",
         type=positive_int,
@@ -273,18 +274,18 @@ def main(argv=None) -> None:
         help="samples between evaluations, a divisor of --budget (default: 10000, or the "
         "budget if smaller)",
     )
-    t.add_argument("--out", type=Path, required=True)
+    t.add_argument("--out", type=out_dir, required=True)
     f = sub.add_parser("figure", help="figure F1: every method on the 10-boat problem")
     f.add_argument("--quick", action="store_true", help="2 seeds, budgets / 5 (minutes)")
     f.add_argument("--seeds", type=positive_int, default=None, help="default: 5 (quick: 2)")
-    f.add_argument("--out", type=Path, required=True)
+    f.add_argument("--out", type=out_dir, required=True)
     r = sub.add_parser(
         "regularization",
         help="choose lambda of the regularised correction on held-out seeds (100-104)",
     )
     r.add_argument("--quick", action="store_true", help="the quick preset's budgets")
     r.add_argument("--lambdas", type=float, nargs="+", default=None)
-    r.add_argument("--out", type=Path, required=True)
+    r.add_argument("--out", type=out_dir, required=True)
     args = parser.parse_args(argv)
     if args.command == "regularization":
         from experiments.fisheries_f1 import LAMBDAS, select_regularization

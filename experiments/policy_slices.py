@@ -28,7 +28,7 @@ from matplotlib.patches import Patch  # noqa: E402
 
 from envs_jax import crosswalk as cw  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
-from experiments.common import use_all_cores, write_json  # noqa: E402
+from experiments.common import out_dir, use_all_cores, write_json  # noqa: E402
 from experiments.crosswalk import HISTORY  # noqa: E402
 from experiments.crosswalk_pareto import representative  # noqa: E402
 
@@ -150,7 +150,7 @@ def main(argv=None) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--out", type=Path, required=True, help="the folder of pareto.json")
+    parser.add_argument("--out", type=out_dir, required=True, help="the folder of pareto.json")
     args = parser.parse_args(argv)
     try:
         run(args.out)

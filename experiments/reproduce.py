@@ -24,7 +24,7 @@ import jax
 
 from experiments import budget, crosswalk_curves, crosswalk_pareto, fisheries_f1, policy_slices
 from experiments import crosswalk_methods as cm
-from experiments.common import machine, positive_int, use_all_cores, write_json
+from experiments.common import machine, out_dir, positive_int, use_all_cores, write_json
 
 STAGES = ("f1", "f2", "f3", "f4", "f5")
 PRESETS = ("full", "quick", "tiny")
@@ -384,7 +384,7 @@ def main(argv=None) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--out", type=out_dir, required=True)
     parser.add_argument("--quick", action="store_true", help="the quick preset (minutes)")
     parser.add_argument("--preset", choices=PRESETS, default=None, help="overrides --quick")
     parser.add_argument("--configs", type=positive_int, default=None, help="F2 schedules")

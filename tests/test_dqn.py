@@ -377,6 +377,9 @@ def test_a_file_that_is_not_a_checkpoint_is_named_in_the_error(tmp_path):
                 load(tmp_path / f"{name}.npz")
     with pytest.raises(FileNotFoundError, match="no checkpoint at"):
         checkpoint.read_config(tmp_path / "missing.npz")
+    (tmp_path / "checkpoints").mkdir()  # the folder given instead of one of its files
+    with pytest.raises(ValueError, match="checkpoints is a directory, not a dcjax checkpoint"):
+        checkpoint.read_config(tmp_path / "checkpoints")
     assert checkpoint.read_config(good) == {"hidden": [8]}
 
 

@@ -96,3 +96,39 @@ def test_training_commands_refuse_bad_budgets(tmp_path, capsys):
     with pytest.raises(SystemExit):
         cw_exp.main(["single", "--eval-every", "0", "--out", str(tmp_path)])
     assert not list(tmp_path.iterdir())  # refused before anything was written
+
+
+def test_every_command_refuses_an_out_folder_it_cannot_write_before_working(tmp_path, capsys):
+    import importlib
+    import os
+
+    afile = tmp_path / "results.txt"
+    afile.write_text("")
+    commands = {
+        "experiments.fisheries": ["baselines"],
+        "experiments.crosswalk": ["baselines"],
+        "experiments.reproduce": [],
+        "experiments.crosswalk_pareto": [],
+        "experiments.budget": [],
+        "experiments.crosswalk_curves": [],
+        "experiments.policy_slices": [],
+        "benchmarks.train_throughput": [],
+        "benchmarks.env_throughput": [],
+    }
+    for module, args in commands.items():
+        main = importlib.import_module(module).main
+        for out, says in (
+            (afile, "results.txt is a file, not a folder"),
+            (afile / "sub", "results.txt is a file"),
+        ):
+            with pytest.raises(SystemExit) as exit_:
+                main([*args, "--out", str(out)])
+            assert exit_.value.code == 2 and says in capsys.readouterr().err, module
+    if os.geteuid() != 0:  # root writes anywhere
+        locked = tmp_path / "locked"
+        locked.mkdir(mode=0o500)
+        with pytest.raises(SystemExit):
+            fi_exp.main(["baselines", "--out", str(locked / "new")])
+        assert "no permission to write in" in capsys.readouterr().err
+    made = {p.name for p in tmp_path.iterdir()} - {"locked"}
+    assert made == {"results.txt"}  # nothing was written
