@@ -96,10 +96,41 @@ def use_all_cores() -> int:
     return sweep.use_cpu_cores(**settings)
 
 
+# The instruction-set extensions XLA's CPU compiler can target: they change float rounding.
+_ISA_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512bw", "avx512vl", "avx512_bf16")
+
+
+def cpu_model() -> dict:
+    """The CPU's model and its vector extensions, from /proc/cpuinfo (empty where there is
+    none). XLA compiles for the CPU it runs on, so a result is bit-for-bit reproducible only on
+    the same instruction set: with XLA's top ISA capped at AVX instead of this machine's AVX2,
+    one chunk of the crosswalk DQN already gave other parameters."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return _parse_cpuinfo(f.read())
+    except OSError:
+        return {}
+
+
+def _parse_cpuinfo(text: str) -> dict:
+    first = text.split("\n\n", 1)[0]  # the first processor's fields
+    fields = dict(
+        (k.strip(), v.strip()) for k, _, v in (line.partition(":") for line in first.splitlines())
+    )
+    flags = set(fields.get("flags", "").split())
+    return {
+        "model": fields.get("model name", ""),
+        "family": fields.get("cpu family", ""),
+        "model_number": fields.get("model", ""),
+        "isa": [f for f in _ISA_FLAGS if f in flags],
+    }
+
+
 def machine() -> dict:
     return {
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
+        "cpu": cpu_model(),
         "cpu_count": os.cpu_count(),
         "jax": jax.__version__,
         "backend": jax.default_backend(),

@@ -132,3 +132,20 @@ def test_every_command_refuses_an_out_folder_it_cannot_write_before_working(tmp_
         assert "no permission to write in" in capsys.readouterr().err
     made = {p.name for p in tmp_path.iterdir()} - {"locked"}
     assert made == {"results.txt"}  # nothing was written
+
+
+def test_results_record_the_cpus_model_and_vector_extensions():
+    from experiments.common import _parse_cpuinfo, machine
+
+    text = (
+        "processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 25\nmodel\t\t: 17\n"
+        "model name\t: AMD EPYC 9R14\nflags\t\t: fpu sse4_2 avx avx2 fma avx512f avx512bw\n"
+        "\nprocessor\t: 1\nmodel name\t: another\n"
+    )
+    assert _parse_cpuinfo(text) == {
+        "model": "AMD EPYC 9R14",
+        "family": "25",
+        "model_number": "17",
+        "isa": ["sse4_2", "avx", "avx2", "fma", "avx512f", "avx512bw"],
+    }
+    assert "cpu" in machine()
