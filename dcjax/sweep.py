@@ -218,9 +218,10 @@ def use_cpu_cores(
     2-core machine: one crosswalk DQN run 1.11x (55.1k to 61.6k samples/s, one thread), five
     vmapped on two devices 1.12x, one single-boat fisheries run 1.14x (one thread); both
     environments' steps unchanged (their samples identical). Not the default: some sums round
-    differently, so runs take other trajectories than the committed results (five
-    single-pedestrian crosswalk seeds of 500k samples: one ended on a policy that waits,
-    success 81% against 99.6%; over ten seeds 70% against 82%). Ignored when an accelerator
+    differently, so runs take other trajectories than the default's on the same CPU (five
+    single-pedestrian crosswalk seeds of 500k samples, on 2026-12-15's CPU: one ended on a
+    policy that waits, success 81% against 99.6%; over ten seeds 70% against 82%; the README's
+    Training section has how fragile that result is on any setting). Ignored when an accelerator
     plugin is installed (the option would reach its compiler too) or where ``XLA_FLAGS`` sets
     ``-unroll-threshold`` already.
 
