@@ -670,6 +670,7 @@ def run(
     checkpoint_path: Path | None = None,
     checkpoint_every: int | None = None,
     checkpoint_seconds: float = 60.0,
+    save_last: bool = True,
     stop_after: int | None = None,
     progress: bool = True,
     desc: str = "training",
@@ -689,7 +690,8 @@ def run(
     ``checkpoint_seconds`` after the previous save, and at least nine times the previous
     save's own duration, so that saving never takes more than a tenth of the time (ten
     crosswalk DQN runs took 5-8 s to save, about as long as a chunk of their training).
-    Where it is saved changes no result.
+    Where it is saved changes no result. ``save_last=False`` skips the save after the last
+    chunk, for a caller that keeps the result itself and would only delete the file.
     """
     num_runs = _num_runs(keys, hparams)
     settings = settings or [{} for _ in range(num_runs)]
@@ -759,6 +761,8 @@ def run(
             if checkpoint_every is not None
             else since >= max(checkpoint_seconds, 9 * save_s)
         )
+        if c + 1 == total and not save_last:
+            due = False
         if checkpoint_path is not None and due:
             t_save = _now()
             checkpoint.save(

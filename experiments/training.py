@@ -38,6 +38,7 @@ def run_sweep(
         csv_path=out / f"{name}_metrics.csv",
         checkpoint_path=state_path,
         checkpoint_every=checkpoint_every,
+        save_last=False,  # the policies are saved below; the state would only be deleted
         desc=name,
         mode=mode,
         num_chunks=num_chunks,

@@ -298,6 +298,8 @@ def test_state_checkpoints_come_by_chunks_or_by_time(tmp_path, monkeypatch):
         ({}, 40.0, 0.0, [2, 4]),
         ({}, 70.0, 10.0, [1, 3, 4]),  # saving took 10 s: the next one waits 90 s
         ({"checkpoint_seconds": 0.0, "stop_after": 2}, 1.0, 0.0, [1, 2]),
+        ({"checkpoint_every": 2, "save_last": False}, 1.0, 0.0, [2]),
+        ({"save_last": False, "stop_after": 3}, 1.0, 0.0, [3]),  # interrupted: saved
     ):
         took.update(chunk=chunk_s, save=save_s)
         saved.clear()
