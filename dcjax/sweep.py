@@ -215,8 +215,9 @@ def use_cpu_cores(
     from about 10 to 32 and then leaves it as scalar code, where the loop it would otherwise
     vectorise runs several times faster. A network of width 32 or 16 on a batch of 32 is made
     of such arrays (a bias and ReLU on (32, 32): 700 ns, 95 ns at 50). Measured at 50 on the
-    2-core machine: one crosswalk DQN run 1.11x (55.1k to 61.6k samples/s, one thread), five
-    vmapped on two devices 1.12x, one single-boat fisheries run 1.14x (one thread); both
+    2-core machine's AVX-512 CPU: one crosswalk DQN run 1.11x (55.1k to 61.6k samples/s, one
+    thread), five vmapped on two devices 1.12x, one single-boat fisheries run 1.14x (one
+    thread); on an AVX2 EPYC (family 25 model 1) no gain (0.99x and 1.03x); both
     environments' steps unchanged (their samples identical). Not the default: some sums round
     differently, so runs take other trajectories than the default's on the same CPU (five
     single-pedestrian crosswalk seeds of 500k samples, on 2026-12-15's CPU: one ended on a
