@@ -689,7 +689,7 @@ def run(
     to ``checkpoint_path`` after the last chunk and, on the way, after every
     ``checkpoint_every`` chunks, or by default (None) after the first chunk that ends at least
     ``checkpoint_seconds`` after the previous save, and at least nine times the previous
-    save's own duration, so that saving never takes more than a tenth of the time (ten
+    save's own duration, so that saving takes at most about a tenth of the time (ten
     crosswalk DQN runs took 5-8 s to save, about as long as a chunk of their training).
     Where it is saved changes no result. ``save_last=False`` skips the save after the last
     chunk, for a caller that keeps the result itself and would only delete the file.
@@ -756,14 +756,12 @@ def run(
             step = int(np.mean(history["samples"][-1]))
             for k in metrics:
                 writer.add_scalar(k, float(np.mean(history[k][-1])), step)
-        since = _now() - last_save
-        due = c + 1 == end or (
+        periodic = (
             (c + 1) % checkpoint_every == 0
             if checkpoint_every is not None
-            else since >= max(checkpoint_seconds, 9 * save_s)
+            else _now() - last_save >= max(checkpoint_seconds, 9 * save_s)
         )
-        if c + 1 == total and not save_last:
-            due = False
+        due = (c + 1 == end or periodic) and (save_last or c + 1 < total)
         if checkpoint_path is not None and due:
             t_save = _now()
             checkpoint.save(
