@@ -8,7 +8,6 @@ hidden behind the obstacle. Pedestrians' arrows show their current speed.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from pathlib import Path
 
 import matplotlib
@@ -17,7 +16,7 @@ matplotlib.use("Agg")  # files only; no display needed
 
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from matplotlib import animation, patches  # noqa: E402
+from matplotlib import patches  # noqa: E402
 
 from envs_jax import crosswalk as cw  # noqa: E402
 
@@ -310,11 +309,19 @@ def episode_strip(episode, params, frames: int = 6, title: str | None = None):
 
 
 def episode_gif(episode, params, path: Path, fps: int = 4, title: str | None = None) -> Path:
-    """An animated GIF of a recorded episode, one frame per decision step."""
+    """An animated GIF of a recorded episode, one frame per decision step; the last frame
+    stays on screen a second longer.
+
+    Each frame is drawn once and handed to Pillow: matplotlib's ``FuncAnimation`` with its
+    ``PillowWriter`` drew every frame three times (a 47-step episode took 23 s)."""
+    from PIL import Image  # matplotlib's own dependency
+
     fig, ax = plt.subplots(figsize=(10, 4.4))
     _legend(fig)
-
-    def frame(t):
+    # Fixed margins, the same for every frame (tight_layout would move the axes between them).
+    fig.subplots_adjust(left=0.07, right=0.99, top=0.93, bottom=0.17)
+    images = []
+    for t in range(episode.length + 1):
         ax.clear()
         action = episode.actions[t] if t < episode.length else None
         draw_scene(
@@ -326,14 +333,17 @@ def episode_gif(episode, params, path: Path, fps: int = 4, title: str | None = N
             outcome=_outcome(episode, t),
             title=title,
         )
-        return []
-
-    # Fixed margins: tight_layout would be computed before anything is drawn.
-    fig.subplots_adjust(left=0.07, right=0.99, top=0.93, bottom=0.17)
-    frames: Sequence[int] = list(range(episode.length + 1)) + [episode.length] * fps  # pause
-    anim = animation.FuncAnimation(fig, frame, frames=frames, blit=False)
+        fig.canvas.draw()
+        images.append(Image.fromarray(np.asarray(fig.canvas.buffer_rgba())).convert("RGB"))
+    plt.close(fig)
+    frame_ms = round(1000 / fps)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    anim.save(path, writer=animation.PillowWriter(fps=fps))
-    plt.close(fig)
+    images[0].save(
+        path,
+        save_all=True,
+        append_images=images[1:],
+        duration=[frame_ms] * episode.length + [frame_ms + 1000],
+        loop=0,
+    )
     return path

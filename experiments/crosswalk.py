@@ -142,7 +142,8 @@ HISTORY = 4  # the paper's k-Markov approximation
 
 def network_for(params: cw.CrosswalkParams, hidden) -> tuple:
     env = KMarkov(cw.Crosswalk(), HISTORY)
-    obs, _ = env.reset(jax.random.key(0), params)
+    # jitted: run eagerly, the reset's ~150 operations compile one at a time (2.5 s)
+    obs, _ = jax.jit(env.reset)(jax.random.key(0), params)
     n_actions = len(params.accelerations)
     network = {
         "hidden": list(hidden),

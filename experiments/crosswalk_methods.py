@@ -52,7 +52,8 @@ def history_env() -> KMarkov:
 
 
 def _history_example(params: cw.CrosswalkParams) -> jax.Array:
-    return history_env().reset(jax.random.key(0), params)[0]
+    # jitted: run eagerly, the reset's ~150 operations compile one at a time (2.5 s)
+    return jax.jit(history_env().reset)(jax.random.key(0), params)[0]
 
 
 def single_model() -> tuple[QModel, dict]:

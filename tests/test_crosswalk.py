@@ -195,7 +195,7 @@ def test_appearing_pedestrians_enter_at_the_start_of_the_crosswalk():
 def test_reset_distribution():
     params = cw.train()
     keys = jax.random.split(jax.random.key(0), 20000)
-    _, s = jax.vmap(ENV.reset, in_axes=(0, None))(keys, params)
+    _, s = jax.jit(jax.vmap(ENV.reset, in_axes=(0, None)))(keys, params)
     present = np.asarray(s.present)
     empty = ~present.any(axis=1)
     # P(no pedestrian) = 0.3 + 0.7 * 0.7^10
@@ -340,11 +340,12 @@ def test_same_key_same_episode_and_vmap_equals_loop():
         _, rest = jax.lax.scan(body, s, jnp.arange(6))
         return jnp.concatenate([obs[None], rest])
 
-    batched = np.asarray(jax.jit(jax.vmap(run))(keys))
+    run_all = jax.jit(jax.vmap(run))
+    batched = np.asarray(run_all(keys))
     run_one = jax.jit(run)
     looped = np.stack([np.asarray(run_one(k)) for k in keys])
     np.testing.assert_allclose(batched, looped, rtol=1e-6, atol=1e-6)
-    again = np.asarray(jax.jit(jax.vmap(run))(keys))
+    again = np.asarray(run_all(keys))
     np.testing.assert_array_equal(batched, again)
     assert not np.allclose(batched[0], batched[1])
 

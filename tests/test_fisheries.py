@@ -157,12 +157,13 @@ def test_determinism_and_vmap_equals_loop():
         obs, state, r, *_ = ENV.step(key, state, action, p)
         return obs, r
 
-    obs_v, r_v = jax.jit(jax.vmap(run))(keys, actions)
+    batched = jax.jit(jax.vmap(run))
+    obs_v, r_v = batched(keys, actions)
     for i in range(6):
         obs_i, r_i = run(keys[i], actions[i])
         np.testing.assert_array_equal(np.asarray(obs_v[i]), np.asarray(obs_i))
         np.testing.assert_array_equal(np.asarray(r_v[i]), np.asarray(r_i))
-    again = jax.jit(jax.vmap(run))(keys, actions)
+    again = batched(keys, actions)
     np.testing.assert_array_equal(np.asarray(again[0]), np.asarray(obs_v))
 
 
@@ -245,9 +246,10 @@ def test_switch_policy_scores_each_policy_as_its_own_evaluator():
     fixed = fixed_or_random_policy(space)
     threshold = lambda key, obs, level: jnp.where(obs < level, 3, 2).astype(jnp.int32)
     both = make_evaluator(ENV, p, switch_policy(fixed, threshold), 64, 30)
+    fixed_alone = make_evaluator(ENV, p, fixed, 64, 30)
     for index, thetas, alone in (
-        (0, (jnp.int32(-1), jnp.float32(0.0)), make_evaluator(ENV, p, fixed, 64, 30)),
-        (0, (jnp.int32(1), jnp.float32(0.0)), make_evaluator(ENV, p, fixed, 64, 30)),
+        (0, (jnp.int32(-1), jnp.float32(0.0)), fixed_alone),
+        (0, (jnp.int32(1), jnp.float32(0.0)), fixed_alone),
         (1, (jnp.int32(0), jnp.float32(0.45)), make_evaluator(ENV, p, threshold, 64, 30)),
     ):
         got = both(jax.random.key(4), (jnp.int32(index), thetas))

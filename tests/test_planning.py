@@ -29,19 +29,16 @@ def brute_force_values(p, joint_vectors, gamma, iters=3000):
         r_row, t_row = [], []
         for f in states:
             region = math.floor(f / n)
+            ks = np.arange(0, 4 * region + 40)
             capped = sum(
-                sum(
-                    min(k, region) * stats.poisson.pmf(k, p.efficiency * ai * region)
-                    for k in range(0, 4 * region + 40)
-                )
+                np.sum(np.minimum(ks, region) * stats.poisson.pmf(ks, p.efficiency * ai * region))
                 for ai in a
             )
             r_row.append((capped - p.fishing_cost * np.sum(a**2)) / f_max)
             mu = p.efficiency * a.sum() * f / n
+            catches = np.arange(0, int(f - p.min_population) + 1)
             row = np.zeros(len(states))
-            for c in range(0, int(f - p.min_population) + 1):
-                nxt = grown(f - c)
-                row[nxt - lo] += stats.poisson.pmf(c, mu)
+            np.add.at(row, [grown(f - c) - lo for c in catches], stats.poisson.pmf(catches, mu))
             t_row.append(row)
         rewards.append(r_row)
         trans.append(t_row)

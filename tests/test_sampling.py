@@ -95,10 +95,11 @@ def test_empty_draws_are_zero_and_sparse_multinomial_is_the_same(sampler):
     out = jax.jit(jax.vmap(lambda k, x: sampling.poisson(k, x, sampler)))(keys, lam)
     assert np.all(np.asarray(out)[np.asarray(lam) == 0] == 0)
     n = jnp.where(jnp.arange(400) % 4 == 0, 0.0, 20000.0)
+    # p traced, as in the environments (and one program for the three values)
+    draw = jax.jit(jax.vmap(lambda k, m, p: sampling.binomial(k, m, p, sampler), (0, 0, None)))
     for p in (0.0, 0.3, 1.0):
-        draw = jax.jit(jax.vmap(lambda k, m, p=p: sampling.binomial(k, m, p, sampler)))
         expect = {0.0: 0 * n, 0.3: None, 1.0: n}[p]
-        got = np.asarray(draw(keys, n))
+        got = np.asarray(draw(keys, n, jnp.float32(p)))
         assert np.all(got[np.asarray(n) == 0] == 0)
         if expect is not None:
             np.testing.assert_array_equal(got, np.asarray(expect))
@@ -106,8 +107,9 @@ def test_empty_draws_are_zero_and_sparse_multinomial_is_the_same(sampler):
     spread = lambda sparse: jax.jit(
         jax.vmap(lambda k, t: sampling.multinomial_equal(k, t, 10, sampler, sparse=sparse))
     )(keys, total)
-    np.testing.assert_array_equal(np.asarray(spread(True)), np.asarray(spread(False)))
-    assert np.all(np.asarray(spread(True)).sum(axis=1) == np.asarray(total))
+    sparse = np.asarray(spread(True))
+    np.testing.assert_array_equal(sparse, np.asarray(spread(False)))
+    assert np.all(sparse.sum(axis=1) == np.asarray(total))
 
 
 def test_log_pmfs_against_scipy():
