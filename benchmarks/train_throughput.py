@@ -99,7 +99,7 @@ def _time_settings(settings, repeats: int) -> list[dict]:
 def crosswalk_trainer(num_envs: int, chunk: int, eval_episodes: int, train_freq: int = 4):
     env = KMarkov(cw.Crosswalk(), 4)
     tp, ep = cw.train(), cw.evaluation()
-    obs, _ = jax.jit(env.reset)(jax.random.key(0), tp)  # eagerly: 150 compiles, 2.5 s
+    obs, _ = jax.jit(env.reset)(jax.random.key(0), tp)  # eagerly: 150 compiles, 2.5 s once
     qmodel = mlp_qmodel(obs, 4, dqn.CROSSWALK_HIDDEN["dqn"], dueling=True)
     config = dqn.crosswalk_config(
         chunk * 100,

@@ -140,10 +140,18 @@ def print_table(payload: dict) -> None:
 HISTORY = 4  # the paper's k-Markov approximation
 
 
+@jax.jit
+def example_observation(params: cw.CrosswalkParams) -> jax.Array:
+    """The k-Markov input at the reset of key 0, the example the networks are built from.
+
+    Jitted, so each configuration's reset compiles once per process; run eagerly, its ~150
+    operations compiled one at a time (2.5 s in every process)."""
+    return KMarkov(cw.Crosswalk(), HISTORY).reset(jax.random.key(0), params)[0]
+
+
 def network_for(params: cw.CrosswalkParams, hidden) -> tuple:
     env = KMarkov(cw.Crosswalk(), HISTORY)
-    # jitted: run eagerly, the reset's ~150 operations compile one at a time (2.5 s)
-    obs, _ = jax.jit(env.reset)(jax.random.key(0), params)
+    obs = example_observation(params)
     n_actions = len(params.accelerations)
     network = {
         "hidden": list(hidden),

@@ -29,7 +29,7 @@ from dcjax.evaluate import make_evaluator
 from dcjax.networks import QModel, mlp_qmodel
 from envs_jax import crosswalk as cw
 from envs_jax.wrappers import KMarkov
-from experiments.crosswalk import HISTORY, crossing_metrics, network_for
+from experiments.crosswalk import HISTORY, crossing_metrics, example_observation, network_for
 
 FUSIONS = {"maxsum": "sum", "maxmin": "min"}
 CORRECTION_WEIGHT = 0.1  # w of the released experiments
@@ -49,11 +49,6 @@ LABELS = {
 
 def history_env() -> KMarkov:
     return KMarkov(cw.Crosswalk(), HISTORY)
-
-
-def _history_example(params: cw.CrosswalkParams) -> jax.Array:
-    # jitted: run eagerly, the reset's ~150 operations compile one at a time (2.5 s)
-    return jax.jit(history_env().reset)(jax.random.key(0), params)[0]
 
 
 def single_model() -> tuple[QModel, dict]:
@@ -86,7 +81,7 @@ def model(method: str, lo_example: Any = None) -> tuple[QModel, dict]:
             raise ValueError(f"{method} needs the single network's parameters (lo_example)")
         fuse = FUSIONS[method.removesuffix("_correction")]
         hidden = dqn.CROSSWALK_HIDDEN["correction"]
-        obs = _history_example(params)
+        obs = example_observation(params)
         delta = mlp_qmodel(obs, len(params.accelerations), hidden, dueling=True, zero_head=True)
         qmodel = corrections.corrected(
             q_lo(fuse), delta, weight=CORRECTION_WEIGHT, lo_params=lo_example
@@ -100,7 +95,7 @@ def model(method: str, lo_example: Any = None) -> tuple[QModel, dict]:
             "history": HISTORY,
         }
     elif method == "vdn":
-        sub_obs = cw.decompose(_history_example(params))[0]
+        sub_obs = cw.decompose(example_observation(params))[0]
         qmodel = vdn.vdn_entities(sub_obs, cw.decompose, len(params.accelerations))
         network = {"hidden": list(vdn.VDN_HIDDEN), "dueling": False, "mix": "mean"}
     else:
