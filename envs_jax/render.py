@@ -313,7 +313,8 @@ def episode_gif(episode, params, path: Path, fps: int = 4, title: str | None = N
     stays on screen a second longer.
 
     Each frame is drawn once and handed to Pillow: matplotlib's ``FuncAnimation`` with its
-    ``PillowWriter`` drew every frame three times (a 47-step episode took 23 s)."""
+    ``PillowWriter`` drew every frame three times (a 47-step episode's GIF: 29 s before, 11 s
+    now, both under a profiler)."""
     from PIL import Image  # matplotlib's own dependency
 
     fig, ax = plt.subplots(figsize=(10, 4.4))
