@@ -45,6 +45,7 @@ from envs_jax import crosswalk as cw
 from envs_jax.fisheries import Fisheries, single_boat
 from envs_jax.wrappers import KMarkov
 from experiments.common import machine, out_dir, positive_int, use_all_cores, write_json
+from experiments.crosswalk import example_observation
 
 
 def _time_settings(settings, repeats: int) -> list[dict]:
@@ -99,8 +100,7 @@ def _time_settings(settings, repeats: int) -> list[dict]:
 def crosswalk_trainer(num_envs: int, chunk: int, eval_episodes: int, train_freq: int = 4):
     env = KMarkov(cw.Crosswalk(), 4)
     tp, ep = cw.train(), cw.evaluation()
-    obs, _ = jax.jit(env.reset)(jax.random.key(0), tp)  # eagerly: 150 compiles, 2.5 s once
-    qmodel = mlp_qmodel(obs, 4, dqn.CROSSWALK_HIDDEN["dqn"], dueling=True)
+    qmodel = mlp_qmodel(example_observation(tp), 4, dqn.CROSSWALK_HIDDEN["dqn"], dueling=True)
     config = dqn.crosswalk_config(
         chunk * 100,
         num_envs=num_envs,
