@@ -61,6 +61,9 @@ class DQNConfig:
     eval_every: int = 20_000  # samples per chunk; a greedy evaluation ends each chunk
     eval_episodes: int = 1000
     eval_max_steps: int = 100
+    # Also keep the parameters of the best evaluation so far (highest score, the latest among
+    # ties) in ``TrainState.best``: the paper reports networks picked from frozen snapshots.
+    keep_best: bool = False
 
     def __post_init__(self):
         validate_config(self)
@@ -104,6 +107,9 @@ def validate_config(c: DQNConfig) -> None:
         "eval_max_steps",
     ):
         _positive_int(c, name)
+    for name in ("double", "prioritized", "keep_best"):
+        if not isinstance(getattr(c, name), bool):
+            raise ValueError(f"invalid {name}={getattr(c, name)!r}: needs True or False")
     if not isinstance(c.train_start, int) or c.train_start < 0:
         raise ValueError(f"invalid train_start={c.train_start!r}: needs an int >= 0")
     if c.num_envs % c.train_freq and c.train_freq % c.num_envs:
@@ -212,6 +218,15 @@ def huber(x: jax.Array, delta: float) -> jax.Array:
 
 
 @struct.dataclass
+class Snapshot:
+    """The parameters of one evaluation with its score and sample count (-1: none yet)."""
+
+    params: jax.Array  # flat, as TrainState.params
+    score: jax.Array  # () float32, the evaluation's mean return
+    samples: jax.Array  # () int32
+
+
+@struct.dataclass
 class TrainState:
     params: Any
     target_params: Any
@@ -223,6 +238,7 @@ class TrainState:
     samples: jax.Array  # () int32, environment samples so far
     updates: jax.Array  # () int32, gradient updates so far
     chunk: jax.Array  # () int32, chunks completed
+    best: Snapshot | None = None  # with ``DQNConfig.keep_best`` only
 
 
 @dataclasses.dataclass(frozen=True)
@@ -315,6 +331,11 @@ def make_train(
             samples=jnp.int32(0),
             updates=jnp.int32(0),
             chunk=jnp.int32(0),
+            best=(
+                Snapshot(params=params, score=jnp.float32(-jnp.inf), samples=jnp.int32(-1))
+                if config.keep_best
+                else None
+            ),
         )
 
     # -- one gradient update -----------------------------------------------------------------
@@ -498,7 +519,20 @@ def make_train(
             "params_finite": jnp.all(jnp.isfinite(state.params)).astype(jnp.float32),
             **{f"eval_{k}": v for k, v in evaluate(k_eval, state.params, hp.q).items()},
         }
+        if config.keep_best:
+            state = state.replace(best=keep_better(state.best, state, metrics["eval_score"]))
+            metrics["best_score"] = state.best.score
+            metrics["best_samples"] = state.best.samples
         return state, metrics
+
+    def keep_better(best: Snapshot, state: TrainState, score) -> Snapshot:
+        """The new snapshot where its score is at least the best one's (a NaN score never)."""
+        better = score >= best.score
+        return Snapshot(
+            params=jnp.where(better, state.params, best.params),
+            score=jnp.where(better, score, best.score),
+            samples=jnp.where(better, state.samples, best.samples),
+        )
 
     def train(key, hp: HParams):
         state = init(key, hp)

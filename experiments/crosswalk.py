@@ -16,7 +16,9 @@ the single-pedestrian Q-network (the local problem of the decomposition; k = 4 h
 inputs, 2 x 32, dueling) trained by DQN with the crosswalk hyperparameters (exploration 0.5 /
 0.01), one run per seed, the runs trained at once (each its own program: ``sweep``'s ``map``
 mode), evaluated every 20k samples (``--eval-every``) on 1000 episodes of the single-pedestrian
-evaluation configuration. Writes ``DIR/single.json`` and ``DIR/checkpoints/``.
+evaluation configuration. Writes ``DIR/single.json`` and ``DIR/checkpoints/``. ``--select best``
+saves and reports each run's snapshot of its best in-program evaluation instead of its last
+network, scored again on 1000 new evaluation episodes.
 """
 
 from __future__ import annotations
@@ -174,16 +176,33 @@ def learned_metrics(metrics: dict, i: int, chunk: int, params: cw.CrosswalkParam
     }
 
 
+SELECTIONS = ("final", "best")
+
+
 def single(
-    seeds: int, budget: int, out: Path, num_envs: int = 16, eval_every: int | None = None
+    seeds: int,
+    budget: int,
+    out: Path,
+    num_envs: int = 16,
+    eval_every: int | None = None,
+    select: str = "final",
 ) -> dict:
     """``eval_every``: samples between the in-program evaluations (None: the crosswalk
-    configuration's 20000); it must divide ``budget``."""
+    configuration's 20000); it must divide ``budget``.
+
+    ``select``: which network of each run is saved and reported. ``"final"``: the last one,
+    scored by its in-program evaluation. ``"best"``: the one of the in-program evaluation with
+    the highest mean return (the latest among ties; ``DQNConfig.keep_best``), as the paper
+    picked its reported networks from frozen snapshots; it is scored again on 1000 new
+    evaluation episodes (those of ``evaluate --checkpoint`` with its default seed 0), since
+    the score it was chosen by is biased upwards by the choice."""
+    if select not in SELECTIONS:
+        raise ValueError(f"invalid select={select!r}: one of {SELECTIONS}")
     train_params, eval_params = cw.single_pedestrian("train"), cw.single_pedestrian("eval")
     env, qmodel, network = network_for(train_params, dqn.CROSSWALK_HIDDEN["single"])
     network = {**network, "method": "single"}  # so that `evaluate` and `render` reload it
     every = {} if eval_every is None else {"eval_every": eval_every}
-    config = dqn.crosswalk_config(budget, num_envs=num_envs, **every)
+    config = dqn.crosswalk_config(budget, num_envs=num_envs, keep_best=select == "best", **every)
     trainer = dqn.make_train(config, env, qmodel, train_params, eval_params)
     hp = dqn.CROSSWALK_HPARAMS["single"]
     run_seeds, hparams, settings = sweep.grid(hp, seeds)
@@ -192,6 +211,18 @@ def single(
     wall = time.perf_counter() - t0
     last = result.metrics["samples"].shape[1] - 1
     per_seed = [learned_metrics(result.metrics, i, last, eval_params) for i in range(seeds)]
+    flat, selected = None, None
+    if select == "best":
+        flat, selected = best_snapshots(result)
+        fresh = rescore(trainer, flat, eval_params, config.eval_episodes)
+        per_seed = [
+            {
+                **m,
+                "selected_at": s["samples"],
+                "in_program": learned_metrics(result.metrics, i, s["chunk"], eval_params),
+            }
+            for i, (m, s) in enumerate(zip(fresh, selected, strict=True))
+        ]
     summary = {}
     for key in ("crash", "success", "timeout", "time_to_cross"):
         summary[key] = mean_stderr([m[key] for m in per_seed if m[key] is not None])
@@ -202,6 +233,7 @@ def single(
             for k in ("crash", "success", "timeout")
         },
     }
+    env_note = {"env": "crosswalk single_pedestrian('train'), k = 4"}
     paths = save_policies(
         result,
         trainer,
@@ -209,7 +241,8 @@ def single(
         out,
         "crosswalk_single",
         network,
-        {"env": "crosswalk single_pedestrian('train'), k = 4"},
+        env_note if selected is None else [{**env_note, "selected": s} for s in selected],
+        params=flat,
     )
     payload = {
         "per_seed": per_seed,
@@ -220,6 +253,12 @@ def single(
         "checkpoints": paths,
         "settings": {
             "evaluation": "single-pedestrian evaluation configuration, 1000 episodes, greedy",
+            "select": select,
+            "scored_by": (
+                "the last in-program evaluation"
+                if select == "final"
+                else "1000 new evaluation episodes (key 0) of the best in-program snapshot"
+            ),
             "num_envs": num_envs,
             "dqn": dataclasses.asdict(config),
             "hparams": {
@@ -234,6 +273,34 @@ def single(
     }
     write_json(out / "single.json", payload)
     return payload
+
+
+def best_snapshots(result: sweep.SweepResult) -> tuple[np.ndarray, list[dict]]:
+    """Each run's best snapshot (``DQNConfig.keep_best``): the flat parameters (runs, P) and
+    where it was taken (chunk index, samples, in-program score)."""
+    best = result.state.best
+    if best is None:
+        raise ValueError("the runs kept no best snapshot: train with DQNConfig.keep_best")
+    selected = []
+    for i, at in enumerate(np.asarray(best.samples).tolist()):
+        chunks = np.flatnonzero(result.metrics["samples"][i] == at)
+        if at < 0 or len(chunks) != 1:
+            raise ValueError(f"run {i} has no evaluation with a finite score to select")
+        selected.append(
+            {"chunk": int(chunks[0]), "samples": int(at), "score": float(best.score[i])}
+        )
+    return np.asarray(best.params), selected
+
+
+def rescore(
+    trainer: dqn.Trainer, flat: np.ndarray, params: cw.CrosswalkParams, episodes: int, seed=0
+) -> list[dict]:
+    """Greedy crossing metrics of each row of ``flat`` (runs, P) on ``episodes`` episodes of
+    ``params`` from ``jax.random.key(seed)``: the episodes of ``evaluate --checkpoint``."""
+    env = KMarkov(cw.Crosswalk(), HISTORY)
+    act = lambda key, obs, theta: trainer.greedy(theta, obs, None)
+    run = make_evaluator(env, params, act, episodes, params.max_steps)
+    return [crossing_metrics(run(jax.random.key(seed), jnp.asarray(row)), params) for row in flat]
 
 
 def _seconds(value) -> str:
@@ -337,12 +404,21 @@ def main(argv=None) -> None:
         default=None,
         help="samples between evaluations, a divisor of --budget (default: 20000)",
     )
+    p.add_argument(
+        "--select",
+        choices=SELECTIONS,
+        default="final",
+        help="the network saved and reported: the last one (default), or the snapshot of the "
+        "best in-program evaluation, scored again on new episodes",
+    )
     p.add_argument("--out", type=out_dir, required=True)
     args = parser.parse_args(argv)
 
     if args.command == "single":
         try:
-            payload = single(args.seeds, args.budget, args.out, args.num_envs, args.eval_every)
+            payload = single(
+                args.seeds, args.budget, args.out, args.num_envs, args.eval_every, args.select
+            )
         except ValueError as err:  # invalid budget / eval_every / num_envs, before compiling
             parser.error(str(err))
         for i, m in enumerate(payload["per_seed"]):

@@ -3,6 +3,7 @@ determinism, sweeps (seeds, devices), chunked runs, checkpoints and resumption."
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import subprocess
@@ -200,11 +201,15 @@ def test_update_to_sample_ratio_does_not_depend_on_num_envs():
 # Determinism, sweeps, chunks, checkpoints
 
 
-def _small_trainer(total=4000, chunk=2000):
+@functools.cache
+def _small_trainer(total=4000, chunk=2000, keep_best=False):
     """A small MLP on the tabular MDP: quick to compile, and its runs depend on every source
-    of randomness (initialisation, exploration, transitions, replay sampling)."""
+    of randomness (initialisation, exploration, transitions, replay sampling).
+
+    Cached, so that the tests of one worker share its compiled programs (``sweep`` caches
+    them by trainer); ``_small_trainer.__wrapped__`` builds a new one."""
     env, params = TabularMDP(), ChainParams()
-    cfg = small_config(total_samples=total, eval_every=chunk, train_start=500)
+    cfg = small_config(total_samples=total, eval_every=chunk, train_start=500, keep_best=keep_best)
     return dqn.make_train(cfg, env, mlp_qmodel(jnp.zeros(N_STATES), N_ACTIONS, (8,)), params)
 
 
@@ -271,6 +276,37 @@ def test_chunked_run_equals_one_program_and_resumes_identically(tmp_path):
     assert len(lines) == 1 + 2 * 3 and lines[0].startswith("run,seed,chunk,")
 
 
+def test_keep_best_keeps_the_best_evaluations_parameters_and_changes_nothing_else(tmp_path):
+    plain, kept = _small_trainer(total=8000), _small_trainer(total=8000, keep_best=True)
+    seeds, hp, settings = sweep.grid(dqn.HParams(lr=3e-3, exploration_fraction=0.2), 2)
+    keys = sweep.run_keys(seeds)
+    ref = sweep.run(plain, keys, hp, settings=settings, progress=False)
+    # Chunk by chunk, to know every evaluation's parameters; interrupted and resumed on the way.
+    ck = tmp_path / "state.npz"
+    sweep.run(kept, keys, hp, settings=settings, checkpoint_path=ck, stop_after=2, progress=False)
+    res = sweep.run(kept, keys, hp, settings=settings, checkpoint_path=ck, progress=False)
+    assert res.resumed_from_chunk == 2
+    np.testing.assert_array_equal(np.asarray(res.state.params), np.asarray(ref.state.params))
+    for name, values in ref.metrics.items():
+        np.testing.assert_array_equal(res.metrics[name], values)
+    scores = res.metrics["eval_score"]
+    best = [len(s) - 1 - int(np.argmax(s[::-1])) for s in scores]  # the latest among ties
+    assert best[1] < 3  # run 1 is best before its end: the test tells best from final
+    for run in range(2):
+        assert float(res.state.best.score[run]) == scores[run].max()
+        assert int(res.state.best.samples[run]) == res.metrics["samples"][run, best[run]]
+        running_max = np.maximum.accumulate(scores[run])
+        np.testing.assert_array_equal(res.metrics["best_score"][run], running_max)
+    # Run 1 again, chunk by chunk, with the programs the sweep compiled.
+    hp1 = jax.tree.map(lambda x: x[1], hp)
+    state = sweep._single(kept.init)(keys[1], hp1)
+    for _ in range(best[1] + 1):
+        state, _ = sweep._single(kept.chunk, True)(state, hp1)
+    np.testing.assert_array_equal(np.asarray(res.state.best.params[1]), np.asarray(state.params))
+    with pytest.raises(ValueError, match="invalid keep_best=1"):
+        small_config(keep_best=1)
+
+
 def test_state_checkpoints_come_by_chunks_or_by_time(tmp_path, monkeypatch):
     trainer = _small_trainer(total=8000, chunk=2000)  # four chunks
     keys, hp = sweep.run_keys([0]), sweep.stack([dqn.HParams(lr=1e-3)])
@@ -332,7 +368,7 @@ def test_results_files_are_written_whole_with_the_umasks_permissions(tmp_path):
 
 @pytest.mark.parametrize("mode", sweep.MODES)
 def test_compile_ahead_compiles_what_run_then_uses(caplog, mode):
-    trainer = _small_trainer(total=4000, chunk=2000)
+    trainer = _small_trainer.__wrapped__(total=4000, chunk=2000)  # compiled by no other test
     seeds, hp, settings = sweep.grid(dqn.HParams(lr=1e-3), 2)
     keys = sweep.run_keys(seeds)
     placeholder = sweep.stack([dqn.HParams(lr=0.5)] * 2)  # only the shapes matter

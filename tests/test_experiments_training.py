@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 from pathlib import Path
 
@@ -65,20 +66,32 @@ def test_fisheries_single_command(tmp_path):
 
 
 def test_crosswalk_single_command(tmp_path):
+    # With --select best: each run's best snapshot, scored again on new episodes.
     args = ["single", "--seeds", "2", "--budget", "20000", "--eval-every", "10000"]
-    cw_exp.main([*args, "--out", str(tmp_path)])
+    cw_exp.main([*args, "--select", "best", "--out", str(tmp_path)])
     payload = json.loads((tmp_path / "single.json").read_text())
-    assert len(payload["per_seed"]) == 2
+    assert len(payload["per_seed"]) == 2 and payload["settings"]["select"] == "best"
     for m in payload["per_seed"]:
         assert m["crash"] + m["success"] + m["timeout"] == pytest.approx(1.0, abs=1e-6)
     assert payload["curves"]["samples"] == [10000, 20000]
+    rows = list(csv.DictReader((tmp_path / "crosswalk_single_metrics.csv").open()))
+    for seed, m in enumerate(payload["per_seed"]):
+        scores = [float(r["eval_score"]) for r in rows if r["seed"] == str(seed)]
+        chosen = len(scores) - 1 - int(np.argmax(scores[::-1]))  # the latest among ties
+        assert m["selected_at"] == 10000 * (chosen + 1), (scores, m)
+        assert m["in_program"]["success"] == pytest.approx(
+            float(rows[2 * seed + chosen]["eval_rate_success"]), abs=1e-6
+        )
     qmodel, params, config = _reload(payload["checkpoints"][1])
     assert config["network"]["obs_shape"] == [4, 4] and config["run"] == {"seed": 1}
+    assert config["selected"]["samples"] == payload["per_seed"][1]["selected_at"]
     assert qmodel.apply(params, jnp.zeros((4, 4))).shape == (4,)
-    # Its checkpoints reload in the crosswalk commands (evaluate, render).
-    metrics = cw_exp.evaluate_checkpoint(Path(payload["checkpoints"][1]), episodes=20)
+    # Its checkpoints reload in the crosswalk commands (evaluate, render), and their score
+    # is the one `evaluate` gives on its 1000 default episodes.
+    metrics = cw_exp.evaluate_checkpoint(Path(payload["checkpoints"][1]))
     assert metrics["method"] == "single"
-    assert metrics["crash"] + metrics["success"] + metrics["timeout"] == pytest.approx(1.0)
+    for name in ("crash", "success", "timeout", "time_to_cross"):
+        assert metrics[name] == payload["per_seed"][1][name], name
 
 
 def test_training_commands_refuse_bad_budgets(tmp_path, capsys):
