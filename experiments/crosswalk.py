@@ -49,7 +49,7 @@ from experiments.common import (
     use_all_cores,
     write_json,
 )
-from experiments.training import run_sweep, save_policies
+from experiments.training import SELECTIONS, best_snapshots, run_sweep, save_policies
 
 CONFIGS = {"train": cw.train, "eval": cw.evaluation}
 
@@ -176,9 +176,6 @@ def learned_metrics(metrics: dict, i: int, chunk: int, params: cw.CrosswalkParam
     }
 
 
-SELECTIONS = ("final", "best")
-
-
 def single(
     seeds: int,
     budget: int,
@@ -273,23 +270,6 @@ def single(
     }
     write_json(out / "single.json", payload)
     return payload
-
-
-def best_snapshots(result: sweep.SweepResult) -> tuple[np.ndarray, list[dict]]:
-    """Each run's best snapshot (``DQNConfig.keep_best``): the flat parameters (runs, P) and
-    where it was taken (chunk index, samples, in-program score)."""
-    best = result.state.best
-    if best is None:
-        raise ValueError("the runs kept no best snapshot: train with DQNConfig.keep_best")
-    selected = []
-    for i, at in enumerate(np.asarray(best.samples).tolist()):
-        chunks = np.flatnonzero(result.metrics["samples"][i] == at)
-        if at < 0 or len(chunks) != 1:
-            raise ValueError(f"run {i} has no evaluation with a finite score to select")
-        selected.append(
-            {"chunk": int(chunks[0]), "samples": int(at), "score": float(best.score[i])}
-        )
-    return np.asarray(best.params), selected
 
 
 def rescore(

@@ -6,12 +6,14 @@ policy, best time-aware policy) solved on a grid, refined to state the discretis
 scored by simulation on the real 10-boat environment. Writes ``DIR/baselines.json``.
 
 ``python -m experiments.fisheries single --seeds 5 --budget 100000 --out DIR [--lr ...]
-[--eval-every N]``: the single-boat Q-network (the local problem of the decomposition) trained
-by DQN with the paper's fisheries hyperparameters, one run per seed (and per learning rate with
-several ``--lr``), the runs trained at once (each its own program: ``sweep``'s ``map`` mode),
-evaluated every 10k samples or once at the end of a smaller budget (``--eval-every``). Writes
-``DIR/single.json`` (per-seed scores on the local problem, mean and standard error, the local
-problem's DP optimum) and ``DIR/checkpoints/``.
+[--eval-every N] [--select best]``: the single-boat Q-network (the local problem of the
+decomposition) trained by DQN with the paper's fisheries hyperparameters, one run per seed (and
+per learning rate with several ``--lr``), the runs trained at once (each its own program:
+``sweep``'s ``map`` mode), evaluated every 10k samples or once at the end of a smaller budget
+(``--eval-every``). Writes ``DIR/single.json`` (per-seed scores on the local problem, mean and
+standard error, the local problem's DP optimum) and ``DIR/checkpoints/``. ``--select best``
+saves and scores each run's snapshot of its best in-program evaluation instead of its last
+network, on 100 new episodes.
 
 ``python -m experiments.fisheries regularization --out DIR [--quick] [--lambdas ...]``: chooses
 lambda of the regularised max-sum correction of F1 on held-out seeds (100-104), one sweep over
@@ -45,7 +47,7 @@ from experiments.common import (
     use_all_cores,
     write_json,
 )
-from experiments.training import run_sweep, save_policies
+from experiments.training import SELECTIONS, best_snapshots, run_sweep, save_policies
 
 PAPER_SCORES = {  # the paper's bar chart (10 boats, 100 episodes)
     "random": 0.84,
@@ -165,13 +167,22 @@ def single(
     lrs: list[float] | None = None,
     num_envs: int = 16,
     eval_every: int | None = None,
+    select: str = "final",
 ) -> dict:
     """``eval_every``: samples between the in-program evaluations (None: the fisheries
-    configuration's, the budget or 10000 whichever is smaller); it must divide ``budget``."""
+    configuration's, the budget or 10000 whichever is smaller); it must divide ``budget``.
+
+    ``select``: which network of each run is saved and scored: ``"final"``, the last one, by
+    its in-program evaluation; ``"best"``, the snapshot of the in-program evaluation with the
+    highest score (the latest among ties; ``DQNConfig.keep_best``), scored again on 100 new
+    episodes (from ``jax.random.key(0)``), since the score it was chosen by is biased upwards
+    by the choice."""
+    if select not in SELECTIONS:
+        raise ValueError(f"invalid select={select!r}: one of {SELECTIONS}")
     params = single_boat()
     qmodel, network = single_boat_network(params)
     every = {} if eval_every is None else {"eval_every": eval_every}
-    config = dqn.fisheries_config(budget, num_envs=num_envs, **every)
+    config = dqn.fisheries_config(budget, num_envs=num_envs, keep_best=select == "best", **every)
     trainer = dqn.make_train(config, Fisheries(), qmodel, params)
     lrs = lrs or [dqn.FISHERIES_HPARAMS.lr]
     run_seeds, hparams, settings = sweep.grid(dqn.FISHERIES_HPARAMS, seeds, lr=lrs)
@@ -180,6 +191,12 @@ def single(
     wall = time.perf_counter() - t0
     optimum = local_optimum()
     scores = result.final("eval_score")
+    flat, selected = None, None
+    if select == "best":
+        flat, selected = best_snapshots(result)
+        act = lambda key, obs, theta: trainer.greedy(theta, obs, None)
+        run = make_evaluator(Fisheries(), params, act, config.eval_episodes, config.eval_max_steps)
+        scores = np.array([run(jax.random.key(0), jax.numpy.asarray(row)).mean for row in flat])
     by_lr = {}
     for lr in lrs:
         rows = [i for i, s in enumerate(settings) if s["lr"] == lr]
@@ -191,7 +208,11 @@ def single(
             "percent_of_optimum": (100 * s / optimum).tolist(),
             "curve_mean": np.mean(result.metrics["eval_score"][rows], axis=0).tolist(),
         }
+        if selected is not None:
+            by_lr[f"{lr:g}"]["selected_at"] = [selected[i]["samples"] for i in rows]
+            by_lr[f"{lr:g}"]["in_program_scores"] = [selected[i]["score"] for i in rows]
     best = max(by_lr, key=lambda k: by_lr[k]["mean"])
+    env_note = {"env": "fisheries single_boat()"}
     paths = save_policies(
         result,
         trainer,
@@ -199,7 +220,8 @@ def single(
         out,
         "fisheries_single",
         network,
-        {"env": "fisheries single_boat()"},
+        env_note if selected is None else [{**env_note, "selected": s} for s in selected],
+        params=flat,
     )
     payload = {
         **by_lr[best],
@@ -220,7 +242,12 @@ def single(
                 "lr": lrs,
             },
             "network": network,
-            "score": "final in-program greedy evaluation, 100 episodes of the local problem",
+            "select": select,
+            "score": (
+                "final in-program greedy evaluation, 100 episodes of the local problem"
+                if select == "final"
+                else "the best in-program snapshot, 100 new episodes of the local problem (key 0)"
+            ),
             "wall_time_s": wall,
             "machine": machine(),
         },
@@ -274,6 +301,13 @@ def main(argv=None) -> None:
         help="samples between evaluations, a divisor of --budget (default: 10000, or the "
         "budget if smaller)",
     )
+    t.add_argument(
+        "--select",
+        choices=SELECTIONS,
+        default="final",
+        help="the network saved and scored: the last one (default), or the snapshot of the "
+        "best in-program evaluation, scored again on new episodes",
+    )
     t.add_argument("--out", type=out_dir, required=True)
     f = sub.add_parser("figure", help="figure F1: every method on the 10-boat problem")
     f.add_argument("--quick", action="store_true", help="2 seeds, budgets / 5 (minutes)")
@@ -326,7 +360,13 @@ def main(argv=None) -> None:
     if args.command == "single":
         try:
             payload = single(
-                args.seeds, args.budget, args.out, args.lr, args.num_envs, args.eval_every
+                args.seeds,
+                args.budget,
+                args.out,
+                args.lr,
+                args.num_envs,
+                args.eval_every,
+                args.select,
             )
         except ValueError as err:  # invalid budget / eval_every / num_envs, before compiling
             parser.error(str(err))

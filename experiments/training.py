@@ -12,6 +12,8 @@ import numpy as np
 from dcjax import checkpoint, sweep
 from dcjax.dqn import HParams, Trainer
 
+SELECTIONS = ("final", "best")  # which network of a run a training command saves and scores
+
 
 def run_sweep(
     trainer: Trainer,
@@ -89,3 +91,20 @@ def save_policies(
         checkpoint.save(path, params, config)
         paths.append(str(path))
     return paths
+
+
+def best_snapshots(result: sweep.SweepResult) -> tuple[np.ndarray, list[dict]]:
+    """Each run's best snapshot (``DQNConfig.keep_best``): the flat parameters (runs, P) and
+    where it was taken (chunk index, samples, in-program score)."""
+    best = result.state.best
+    if best is None:
+        raise ValueError("the runs kept no best snapshot: train with DQNConfig.keep_best")
+    selected = []
+    for i, at in enumerate(np.asarray(best.samples).tolist()):
+        chunks = np.flatnonzero(result.metrics["samples"][i] == at)
+        if at < 0 or len(chunks) != 1:
+            raise RuntimeError(f"run {i} has no evaluation with a finite score to select")
+        selected.append(
+            {"chunk": int(chunks[0]), "samples": int(at), "score": float(best.score[i])}
+        )
+    return np.asarray(best.params), selected

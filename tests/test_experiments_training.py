@@ -31,7 +31,8 @@ def _reload(path):
     return qmodel, params, config
 
 
-def test_fisheries_single_command(tmp_path):
+@pytest.mark.parametrize("select", ["final", "best"])
+def test_fisheries_single_command(tmp_path, select):
     fi_exp.main(
         [
             "single",
@@ -44,11 +45,24 @@ def test_fisheries_single_command(tmp_path):
             "--lr",
             "1e-3",
             "3e-3",
+            "--select",
+            select,
             "--out",
             str(tmp_path),
         ]
     )
     payload = json.loads((tmp_path / "single.json").read_text())
+    rows = list(csv.DictReader((tmp_path / "fisheries_single_metrics.csv").open()))
+    for i, row in enumerate(payload["by_lr"].values()):
+        for seed, score in enumerate(row["scores"]):
+            curve = [float(r["eval_score"]) for r in rows if r["run"] == str(2 * i + seed)]
+            if select == "final":
+                assert score == pytest.approx(curve[-1], rel=1e-5)
+            else:  # the best evaluation's snapshot, on new episodes: close to its score there
+                chosen = len(curve) - 1 - int(np.argmax(curve[::-1]))
+                assert row["selected_at"][seed] == 400 * (chosen + 1)
+                assert row["in_program_scores"][seed] == pytest.approx(curve[chosen], rel=1e-5)
+                assert score == pytest.approx(curve[chosen], abs=1.0)
     assert set(payload["by_lr"]) == {"0.001", "0.003"}
     assert payload["settings"]["dqn"]["eval_every"] == 400
     for row in payload["by_lr"].values():
