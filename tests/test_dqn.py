@@ -246,7 +246,7 @@ def test_a_vmapped_run_is_the_same_in_any_sweep_of_two_or_more_runs():
 
 
 def test_chunked_run_equals_one_program_and_resumes_identically(tmp_path):
-    trainer = _small_trainer(total=6000, chunk=2000)
+    trainer = _small_trainer(total=8000, chunk=2000)
     seeds, hp, settings = sweep.grid(dqn.HParams(lr=1e-3), 2)
     keys = sweep.run_keys(seeds)
     whole, whole_metrics = sweep.train(trainer, keys, hp)
@@ -273,7 +273,7 @@ def test_chunked_run_equals_one_program_and_resumes_identically(tmp_path):
     np.testing.assert_array_equal(np.asarray(resumed.state.params), np.asarray(whole.params))
     np.testing.assert_allclose(resumed.metrics["eval_score"], whole_metrics["eval_score"])
     lines = log.read_text().splitlines()
-    assert len(lines) == 1 + 2 * 3 and lines[0].startswith("run,seed,chunk,")
+    assert len(lines) == 1 + 2 * 4 and lines[0].startswith("run,seed,chunk,")
 
 
 def test_keep_best_keeps_the_best_evaluations_parameters_and_changes_nothing_else(tmp_path):
