@@ -239,7 +239,7 @@ def single(
         "crosswalk_single",
         network,
         env_note if selected is None else [{**env_note, "selected": s} for s in selected],
-        params=flat,
+        flat_params=flat,
     )
     payload = {
         "per_seed": per_seed,

@@ -221,7 +221,7 @@ def single(
         "fisheries_single",
         network,
         env_note if selected is None else [{**env_note, "selected": s} for s in selected],
-        params=flat,
+        flat_params=flat,
     )
     payload = {
         **by_lr[best],

@@ -59,16 +59,17 @@ def save_policies(
     network: dict,
     extra: dict | list[dict] | None = None,
     tags: list[str] | None = None,
-    params: np.ndarray | None = None,
+    flat_params: np.ndarray | None = None,
 ) -> list[str]:
     """One checkpoint per run: the Q-network's parameters with everything needed to rebuild
     and evaluate it (network architecture, learner config, hyperparameters, seed, metrics).
 
     Files are ``out/checkpoints/<name>_<tag>.npz``; the tag defaults to the run's settings.
-    ``extra``: more config entries, the same for every run or one dict per run. ``params``:
-    the flat parameters to save (runs, P), if not the final ones (e.g. best snapshots)."""
+    ``extra``: more config entries, the same for every run or one dict per run.
+    ``flat_params``: the flat parameters to save (runs, P), if not the final ones (e.g. each
+    run's best snapshot)."""
     paths = []
-    flat = np.asarray(result.state.params if params is None else params)
+    flat = np.asarray(result.state.params if flat_params is None else flat_params)
     for i, run_settings in enumerate(settings):
         params = trainer.unravel(jax.numpy.asarray(flat[i]))
         tag = (
