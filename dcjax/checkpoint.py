@@ -136,6 +136,14 @@ def restore(path: Path | str, template: Any) -> tuple[Any, dict]:
     problems = []
     if len(expected) != len(stored):
         problems.append(f"{len(stored)} arrays stored, {len(expected)} expected")
+        names = {_path_name(p) for p, _ in expected}
+        stored_names = {rec["path"] for rec in meta["leaves"]}
+        for label, extra in (
+            ("missing", names - stored_names),
+            ("not expected", stored_names - names),
+        ):
+            if extra:
+                problems.append(f"{label}: {', '.join(sorted(extra))}")
     for (p, leaf), rec in zip(expected, meta["leaves"], strict=False):
         name = _path_name(p)
         shape, dtype = _signature(leaf)

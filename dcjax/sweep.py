@@ -727,7 +727,14 @@ def run(
     start = 0
     if checkpoint_path is not None and Path(checkpoint_path).exists():
         # Checkpoints hold the real runs only, so a sweep resumes on any number of devices.
-        state, meta = checkpoint.restore(checkpoint_path, ex.template(keys, hparams))
+        try:
+            state, meta = checkpoint.restore(checkpoint_path, ex.template(keys, hparams))
+        except ValueError as err:
+            raise ValueError(
+                f"{err}. It is the state of an interrupted run with other settings (another "
+                "learner configuration, network or number of runs): delete it to start again, "
+                "or resume with the settings it was saved with"
+            ) from err
         start = int(meta["chunk"])
         history = {k: [np.asarray(c) for c in v] for k, v in meta["metrics"].items()}
         state = ex.spread(state)

@@ -303,6 +303,11 @@ def test_keep_best_keeps_the_best_evaluations_parameters_and_changes_nothing_els
     for _ in range(best[1] + 1):
         state, _ = sweep._single(kept.chunk, True)(state, hp1)
     np.testing.assert_array_equal(np.asarray(res.state.best.params[1]), np.asarray(state.params))
+    # The state of an interrupted run without the snapshot does not resume with it.
+    plain_state = tmp_path / "plain_state.npz"
+    sweep.run(plain, keys, hp, checkpoint_path=plain_state, stop_after=1, progress=False)
+    with pytest.raises(ValueError, match=r"missing: best/params.*interrupted run with other"):
+        sweep.run(kept, keys, hp, checkpoint_path=plain_state, progress=False)
     with pytest.raises(ValueError, match="invalid keep_best=1"):
         small_config(keep_best=1)
 
