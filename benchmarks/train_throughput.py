@@ -43,9 +43,8 @@ from dcjax import dqn, sweep
 from dcjax.networks import mlp_qmodel
 from envs_jax import crosswalk as cw
 from envs_jax.fisheries import Fisheries, single_boat
-from envs_jax.wrappers import KMarkov
 from experiments.common import machine, out_dir, positive_int, use_all_cores, write_json
-from experiments.crosswalk import example_observation
+from experiments.crosswalk import example_observation, history_env
 
 
 def _time_settings(settings, repeats: int) -> list[dict]:
@@ -98,7 +97,7 @@ def _time_settings(settings, repeats: int) -> list[dict]:
 
 
 def crosswalk_trainer(num_envs: int, chunk: int, eval_episodes: int, train_freq: int = 4):
-    env = KMarkov(cw.Crosswalk(), 4)
+    env = history_env()
     tp, ep = cw.train(), cw.evaluation()
     qmodel = mlp_qmodel(example_observation(tp), 4, dqn.CROSSWALK_HIDDEN["dqn"], dueling=True)
     config = dqn.crosswalk_config(
@@ -114,7 +113,7 @@ def crosswalk_trainer(num_envs: int, chunk: int, eval_episodes: int, train_freq:
 
 def env_only(num_envs: int, steps: int, repeats: int) -> float:
     """Seconds per vector step of the k = 4 crosswalk with random actions and auto-reset."""
-    row = jax_throughput(KMarkov(cw.Crosswalk(), 4), cw.train(), num_envs, steps, repeats)
+    row = jax_throughput(history_env(), cw.train(), num_envs, steps, repeats)
     return row["median_s"] / steps
 
 

@@ -142,17 +142,22 @@ def print_table(payload: dict) -> None:
 HISTORY = 4  # the paper's k-Markov approximation
 
 
+def history_env() -> KMarkov:
+    """The crosswalk seen through the last ``HISTORY`` observations, as the networks see it."""
+    return KMarkov(cw.Crosswalk(), HISTORY)
+
+
 @jax.jit
 def example_observation(params: cw.CrosswalkParams) -> jax.Array:
     """The k-Markov input at the reset of key 0, the example the networks are built from.
 
     Jitted, so each configuration's reset compiles once per process; run eagerly, its ~150
     operations compiled one at a time (2.5 s in every process)."""
-    return KMarkov(cw.Crosswalk(), HISTORY).reset(jax.random.key(0), params)[0]
+    return history_env().reset(jax.random.key(0), params)[0]
 
 
 def network_for(params: cw.CrosswalkParams, hidden) -> tuple:
-    env = KMarkov(cw.Crosswalk(), HISTORY)
+    env = history_env()
     obs = example_observation(params)
     n_actions = len(params.accelerations)
     network = {
@@ -206,10 +211,11 @@ def single(
     t0 = time.perf_counter()
     result = run_sweep(trainer, run_seeds, hparams, settings, out, "crosswalk_single")
     wall = time.perf_counter() - t0
-    last = result.metrics["samples"].shape[1] - 1
-    per_seed = [learned_metrics(result.metrics, i, last, eval_params) for i in range(seeds)]
     flat, selected = None, None
-    if select == "best":
+    if select == "final":
+        last = result.metrics["samples"].shape[1] - 1
+        per_seed = [learned_metrics(result.metrics, i, last, eval_params) for i in range(seeds)]
+    else:
         flat, selected = best_snapshots(result)
         fresh = rescore(trainer, flat, eval_params, config.eval_episodes)
         per_seed = [
@@ -277,9 +283,8 @@ def rescore(
 ) -> list[dict]:
     """Greedy crossing metrics of each row of ``flat`` (runs, P) on ``episodes`` episodes of
     ``params`` from ``jax.random.key(seed)``: the episodes of ``evaluate --checkpoint``."""
-    env = KMarkov(cw.Crosswalk(), HISTORY)
     act = lambda key, obs, theta: trainer.greedy(theta, obs, None)
-    run = make_evaluator(env, params, act, episodes, params.max_steps)
+    run = make_evaluator(history_env(), params, act, episodes, params.max_steps)
     return [crossing_metrics(run(jax.random.key(seed), jnp.asarray(row)), params) for row in flat]
 
 
@@ -291,7 +296,7 @@ def evaluate_checkpoint(
     checkpoint: Path, episodes: int = 1000, fuse: str | None = None, seed: int = 0
 ) -> dict:
     """A saved network's crossing metrics on its problem's evaluation configuration."""
-    from experiments.crosswalk_methods import history_env, load_q
+    from experiments.crosswalk_methods import load_q
 
     saved = load_q(checkpoint, fuse)
     act = lambda key, obs, theta=None: jnp.argmax(saved.q(obs)).astype(jnp.int32)
@@ -316,7 +321,7 @@ def render_episode(
         act = make_policy(policy, params)
         label = policy
     else:
-        from experiments.crosswalk_methods import history_env, load_q
+        from experiments.crosswalk_methods import load_q
 
         saved = load_q(checkpoint, fuse)
         params = saved.params

@@ -28,8 +28,13 @@ from dcjax import checkpoint, corrections, dqn, vdn
 from dcjax.evaluate import make_evaluator
 from dcjax.networks import QModel, mlp_qmodel
 from envs_jax import crosswalk as cw
-from envs_jax.wrappers import KMarkov
-from experiments.crosswalk import HISTORY, crossing_metrics, example_observation, network_for
+from experiments.crosswalk import (
+    HISTORY,
+    crossing_metrics,
+    example_observation,
+    history_env,
+    network_for,
+)
 
 FUSIONS = {"maxsum": "sum", "maxmin": "min"}
 CORRECTION_WEIGHT = 0.1  # w of the released experiments
@@ -45,10 +50,6 @@ LABELS = {
     "maxmin_correction": "max-min + correction",
     "vdn": "VDN",
 }
-
-
-def history_env() -> KMarkov:
-    return KMarkov(cw.Crosswalk(), HISTORY)
 
 
 def single_model() -> tuple[QModel, dict]:
