@@ -16,9 +16,10 @@ the single-pedestrian Q-network (the local problem of the decomposition; k = 4 h
 inputs, 2 x 32, dueling) trained by DQN with the crosswalk hyperparameters (exploration 0.5 /
 0.01), one run per seed, the runs trained at once (each its own program: ``sweep``'s ``map``
 mode), evaluated every 20k samples (``--eval-every``) on 1000 episodes of the single-pedestrian
-evaluation configuration. Writes ``DIR/single.json`` and ``DIR/checkpoints/``. ``--select best``
-saves and reports each run's snapshot of its best in-program evaluation instead of its last
-network, scored again on 1000 new evaluation episodes.
+evaluation configuration. Writes ``DIR/single.json`` and ``DIR/checkpoints/``. Each run's
+snapshot of its best in-program evaluation is saved and reported, scored again on 1000 new
+evaluation episodes (``--select best``, the default, as the paper's released DQN code restored
+its best network); ``--select final`` keeps the last network instead.
 """
 
 from __future__ import annotations
@@ -187,17 +188,18 @@ def single(
     out: Path,
     num_envs: int = 16,
     eval_every: int | None = None,
-    select: str = "final",
+    select: str = "best",
 ) -> dict:
     """``eval_every``: samples between the in-program evaluations (None: the crosswalk
     configuration's 20000); it must divide ``budget``.
 
-    ``select``: which network of each run is saved and reported. ``"final"``: the last one,
-    scored by its in-program evaluation. ``"best"``: the one of the in-program evaluation with
-    the highest mean return (the latest among ties; ``DQNConfig.keep_best``), as the paper
-    picked its reported networks from frozen snapshots; it is scored again on 1000 new
-    evaluation episodes (those of ``evaluate --checkpoint`` with its default seed 0), since
-    the score it was chosen by is biased upwards by the choice."""
+    ``select``: which network of each run is saved and reported. ``"best"`` (default): the one
+    of the in-program evaluation with the highest mean return (the latest among ties;
+    ``DQNConfig.keep_best``), as the paper's released training script did (``training.py``'s
+    ``SELECTIONS`` has the details); it is scored again on 1000 new evaluation episodes (those
+    of ``evaluate --checkpoint`` with its default seed 0), since the score it was chosen by is
+    biased upwards by the choice. ``"final"``: the last one, scored by its in-program
+    evaluation."""
     if select not in SELECTIONS:
         raise ValueError(f"invalid select={select!r}: one of {SELECTIONS}")
     train_params, eval_params = cw.single_pedestrian("train"), cw.single_pedestrian("eval")
@@ -392,9 +394,10 @@ def main(argv=None) -> None:
     p.add_argument(
         "--select",
         choices=SELECTIONS,
-        default="final",
-        help="the network saved and reported: the last one (default), or the snapshot of the "
-        "best in-program evaluation, scored again on new episodes",
+        default="best",
+        help="the network saved and reported: the snapshot of the best in-program evaluation, "
+        "scored again on new episodes (default, as the paper's released DQN code), or the "
+        "last one",
     )
     p.add_argument("--out", type=out_dir, required=True)
     args = parser.parse_args(argv)

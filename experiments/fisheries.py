@@ -6,14 +6,15 @@ policy, best time-aware policy) solved on a grid, refined to state the discretis
 scored by simulation on the real 10-boat environment. Writes ``DIR/baselines.json``.
 
 ``python -m experiments.fisheries single --seeds 5 --budget 100000 --out DIR [--lr ...]
-[--eval-every N] [--select best]``: the single-boat Q-network (the local problem of the
+[--eval-every N] [--select final]``: the single-boat Q-network (the local problem of the
 decomposition) trained by DQN with the paper's fisheries hyperparameters, one run per seed (and
 per learning rate with several ``--lr``), the runs trained at once (each its own program:
 ``sweep``'s ``map`` mode), evaluated every 10k samples or once at the end of a smaller budget
 (``--eval-every``). Writes ``DIR/single.json`` (per-seed scores on the local problem, mean and
-standard error, the local problem's DP optimum) and ``DIR/checkpoints/``. ``--select best``
-saves and scores each run's snapshot of its best in-program evaluation instead of its last
-network, on 100 new episodes.
+standard error, the local problem's DP optimum) and ``DIR/checkpoints/``. Each run's snapshot
+of its best in-program evaluation is saved and scored, on 100 new episodes (``--select best``,
+the default, as the paper's released DQN code restored its best network); ``--select final``
+keeps the last network instead.
 
 ``python -m experiments.fisheries regularization --out DIR [--quick] [--lambdas ...]``: chooses
 lambda of the regularised max-sum correction of F1 on held-out seeds (100-104), one sweep over
@@ -167,16 +168,16 @@ def single(
     lrs: list[float] | None = None,
     num_envs: int = 16,
     eval_every: int | None = None,
-    select: str = "final",
+    select: str = "best",
 ) -> dict:
     """``eval_every``: samples between the in-program evaluations (None: the fisheries
     configuration's, the budget or 10000 whichever is smaller); it must divide ``budget``.
 
-    ``select``: which network of each run is saved and scored: ``"final"``, the last one, by
-    its in-program evaluation; ``"best"``, the snapshot of the in-program evaluation with the
-    highest score (the latest among ties; ``DQNConfig.keep_best``), scored again on 100 new
-    episodes (from ``jax.random.key(0)``), since the score it was chosen by is biased upwards
-    by the choice."""
+    ``select``: which network of each run is saved and scored: ``"best"`` (default), the
+    snapshot of the in-program evaluation with the highest score (the latest among ties;
+    ``DQNConfig.keep_best``; ``training.py``'s ``SELECTIONS`` has why), scored again on 100
+    new episodes (from ``jax.random.key(0)``), since the score it was chosen by is biased
+    upwards by the choice; ``"final"``, the last one, by its in-program evaluation."""
     if select not in SELECTIONS:
         raise ValueError(f"invalid select={select!r}: one of {SELECTIONS}")
     params = single_boat()
@@ -304,9 +305,10 @@ def main(argv=None) -> None:
     t.add_argument(
         "--select",
         choices=SELECTIONS,
-        default="final",
-        help="the network saved and scored: the last one (default), or the snapshot of the "
-        "best in-program evaluation, scored again on new episodes",
+        default="best",
+        help="the network saved and scored: the snapshot of the best in-program evaluation, "
+        "scored again on new episodes (default, as the paper's released DQN code), or the "
+        "last one",
     )
     t.add_argument("--out", type=out_dir, required=True)
     f = sub.add_parser("figure", help="figure F1: every method on the 10-boat problem")

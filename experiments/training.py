@@ -12,7 +12,16 @@ import numpy as np
 from dcjax import checkpoint, sweep
 from dcjax.dqn import HParams, Trainer
 
-SELECTIONS = ("final", "best")  # which network of a run a training command saves and scores
+# Which network of a run a training command saves and scores. "best", the single commands'
+# default, is what the paper's released code did: its crosswalk training script (with
+# DeepCorrections.jl, on DeepQLearning.jl) ran DeepQLearning.jl's training loop with
+# verbose=true, which saves the network whenever its latest evaluation (the mean undiscounted
+# return of 100 greedy episodes of the training environment, every eval_freq = 10k samples)
+# scores at least the best so far (checked every save_freq = 5k samples after train_start), and
+# restores the saved network at the end. Here the evaluation is the command's in-program one
+# (the evaluation configuration's episodes, every eval_every samples), ties going to the later
+# network as there ("DQNConfig.keep_best").
+SELECTIONS = ("final", "best")
 
 
 def run_sweep(

@@ -33,25 +33,11 @@ def _reload(path):
 
 @pytest.mark.parametrize("select", ["final", "best"])
 def test_fisheries_single_command(tmp_path, select):
-    fi_exp.main(
-        [
-            "single",
-            "--seeds",
-            "2",
-            "--budget",
-            "2000",
-            "--eval-every",
-            "400",
-            "--lr",
-            "1e-3",
-            "3e-3",
-            "--select",
-            select,
-            "--out",
-            str(tmp_path),
-        ]
-    )
+    args = ["single", "--seeds", "2", "--budget", "2000", "--eval-every", "400"]
+    flag = ["--select", "final"] if select == "final" else []  # best is the default
+    fi_exp.main([*args, "--lr", "1e-3", "3e-3", *flag, "--out", str(tmp_path)])
     payload = json.loads((tmp_path / "single.json").read_text())
+    assert payload["settings"]["select"] == select
     rows = list(csv.DictReader((tmp_path / "fisheries_single_metrics.csv").open()))
     for i, row in enumerate(payload["by_lr"].values()):
         for seed, score in enumerate(row["scores"]):
@@ -80,9 +66,9 @@ def test_fisheries_single_command(tmp_path, select):
 
 
 def test_crosswalk_single_command(tmp_path):
-    # With --select best: each run's best snapshot, scored again on new episodes.
+    # By default (--select best): each run's best snapshot, scored again on new episodes.
     args = ["single", "--seeds", "2", "--budget", "20000", "--eval-every", "10000"]
-    cw_exp.main([*args, "--select", "best", "--out", str(tmp_path)])
+    cw_exp.main([*args, "--out", str(tmp_path)])
     payload = json.loads((tmp_path / "single.json").read_text())
     assert len(payload["per_seed"]) == 2 and payload["settings"]["select"] == "best"
     for m in payload["per_seed"]:
