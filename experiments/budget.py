@@ -35,11 +35,16 @@ import numpy as np  # noqa: E402
 
 from dcjax import checkpoint, sweep  # noqa: E402
 from dcjax.networks import zero_params  # noqa: E402
-from envs_jax import crosswalk as cw  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
 from experiments.common import machine, mean_stderr, out_dir, use_all_cores, write_json  # noqa: E402
-from experiments.crosswalk import time_to_cross  # noqa: E402
-from experiments.training import run_sweep, save_policies  # noqa: E402
+from experiments.training import (  # noqa: E402
+    SELECT_HELP,
+    SELECTIONS,
+    chosen,
+    run_sweep,
+    save_policies,
+    with_selected,
+)
 
 PRESETS = {
     "full": {
@@ -77,10 +82,14 @@ SCHEDULES = {  # (exploration fraction, final epsilon): the paper's best
 }
 
 
-def preset_for(name: str) -> dict:
+def preset_for(name: str, select: str = "best") -> dict:
+    """A preset's settings, with which network of each run is kept
+    (``experiments.training.SELECTIONS``)."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}: one of {sorted(PRESETS)}")
-    preset = json.loads(json.dumps(PRESETS[name]))
+    if select not in SELECTIONS:
+        raise ValueError(f"invalid select={select!r}: one of {SELECTIONS}")
+    preset = {**json.loads(json.dumps(PRESETS[name])), "select": select}
     if any(b <= preset["correction"] for b in preset["budgets"]):
         raise ValueError("every budget must exceed the correction's samples")
     for b in [*preset["budgets"], preset["correction"]]:
@@ -95,8 +104,8 @@ def single_budgets(preset: dict) -> list[int]:
     return sorted({*preset["budgets"], *(b - c for b in preset["budgets"])})
 
 
-def run(out: Path, preset_name: str = "full") -> dict:
-    preset = preset_for(preset_name)
+def run(out: Path, preset_name: str = "full", select: str = "best") -> dict:
+    preset = preset_for(preset_name, select)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "budget.json"
     results: dict = {}
@@ -108,7 +117,6 @@ def run(out: Path, preset_name: str = "full") -> dict:
             print(f"{path}: written with other settings; starting over")
     seeds = list(range(preset["seeds"]))
     settings = [{"seed": s} for s in seeds]
-    eval_params = cw.evaluation()
 
     def save():
         payload = {
@@ -127,7 +135,9 @@ def run(out: Path, preset_name: str = "full") -> dict:
         return payload
 
     def sweep_budget(method, trainer, budget, schedule, lo=None, extra=None):
-        """One budget of a method: all seeds in one program, sharing the method's compile."""
+        """One budget of a method: all seeds in one program, sharing the method's compile.
+        Returns the sweep, its wall time, the chosen networks' checkpoints and their metrics
+        (``cm.chosen_metrics``; the single networks are scored by their decomposition)."""
         fraction, eps_end = schedule
         hp = sweep.stack(
             [
@@ -151,6 +161,14 @@ def run(out: Path, preset_name: str = "full") -> dict:
         )
         wall = time.perf_counter() - t0
         _, network = cm.model(method, None if lo is None else lo[0])
+        episodes = preset["episodes"]
+        if method == "single":  # no rescoring: the single networks act through max-min
+            flat, selected = chosen(result, preset["select"])
+            scored = None
+        else:
+            flat, selected, scored = cm.chosen_metrics(
+                result, trainer, method, preset["select"], episodes, hp
+            )
         paths = save_policies(
             result,
             trainer,
@@ -158,22 +176,14 @@ def run(out: Path, preset_name: str = "full") -> dict:
             out,
             f"budget_{method}_{budget}",
             network,
-            extra,
+            with_selected(extra, selected, len(seeds)),
             [f"seed{s}" for s in seeds],
+            flat,
         )
-        return result, wall, [str(Path(p).relative_to(out)) for p in paths]
+        return wall, [str(Path(p).relative_to(out)) for p in paths], scored
 
-    def learned_record(result, budget, wall, paths, **more):
-        m = result.metrics
-        per_seed = [
-            {
-                "seed": s,
-                **{k: float(m[f"eval_rate_{k}"][i, -1]) for k in cm.OUTCOMES},
-                "time_to_cross": time_to_cross(float(m["eval_length_success"][i, -1]), eval_params),
-                "checkpoint": paths[i],
-            }
-            for i, s in enumerate(seeds)
-        ]
+    def learned_record(scored, budget, wall, paths, **more):
+        per_seed = [{"seed": s, **scored[i], "checkpoint": paths[i]} for i, s in enumerate(seeds)]
         return {"samples": budget, "per_seed": per_seed, "wall_time_s": wall, **more}
 
     # -- the trainers: the three on the full problem compile in the background while the single
@@ -200,7 +210,7 @@ def run(out: Path, preset_name: str = "full") -> dict:
 
     for b in needed:
         if str(b) not in singles:
-            _, wall, paths = sweep_budget("single", single_trainer, b, SCHEDULES["single"])
+            wall, paths, _ = sweep_budget("single", single_trainer, b, SCHEDULES["single"])
             singles[str(b)] = {"checkpoints": paths, "wall_time_s": wall}
             save()
 
@@ -237,11 +247,11 @@ def run(out: Path, preset_name: str = "full") -> dict:
         lo = single_params(b - c)
         ahead["maxmin_correction"].result()
         frozen = [{"lo_checkpoint": Path(p).name} for p in singles[str(b - c)]["checkpoints"]]
-        result, wall, paths = sweep_budget(
+        wall, paths, scored = sweep_budget(
             "maxmin_correction", correction_trainer, c, SCHEDULES["maxmin_correction"], lo, frozen
         )
         results[name] = learned_record(
-            result,
+            scored,
             b,
             wall + singles[str(b - c)]["wall_time_s"],
             paths,
@@ -260,8 +270,8 @@ def run(out: Path, preset_name: str = "full") -> dict:
             if name in results:
                 continue
             ahead[method].result()
-            result, wall, paths = sweep_budget(method, trainer, b, SCHEDULES[method])
-            results[name] = learned_record(result, b, wall, paths, schedule=SCHEDULES[method])
+            wall, paths, scored = sweep_budget(method, trainer, b, SCHEDULES[method])
+            results[name] = learned_record(scored, b, wall, paths, schedule=SCHEDULES[method])
             save()
 
     payload = save()
@@ -327,8 +337,9 @@ def main(argv=None) -> None:
     )
     parser.add_argument("--out", type=out_dir, required=True)
     parser.add_argument("--quick", action="store_true", help="the quick preset (minutes)")
+    parser.add_argument("--select", choices=SELECTIONS, default="best", help=SELECT_HELP)
     args = parser.parse_args(argv)
-    payload = run(args.out, "quick" if args.quick else "full")
+    payload = run(args.out, "quick" if args.quick else "full", args.select)
     budgets = payload["settings"]["preset"]["budgets"]
     print(f"{'method':<22}" + "".join(f"{b // 1000:>9}k" for b in budgets))
     for method, c in payload["curves"].items():

@@ -281,13 +281,23 @@ def single(
 
 
 def rescore(
-    trainer: dqn.Trainer, flat: np.ndarray, params: cw.CrosswalkParams, episodes: int, seed=0
+    trainer: dqn.Trainer,
+    flat: np.ndarray,
+    params: cw.CrosswalkParams,
+    episodes: int,
+    seed=0,
+    hypers: list | None = None,
 ) -> list[dict]:
     """Greedy crossing metrics of each row of ``flat`` (runs, P) on ``episodes`` episodes of
-    ``params`` from ``jax.random.key(seed)``: the episodes of ``evaluate --checkpoint``."""
-    act = lambda key, obs, theta: trainer.greedy(theta, obs, None)
+    ``params`` from ``jax.random.key(seed)``: the episodes of ``evaluate --checkpoint``.
+    ``hypers``: each run's ``HParams.q`` (a correction's weight and frozen network), if any."""
+    act = lambda key, obs, theta: trainer.greedy(theta[0], obs, theta[1])
     run = make_evaluator(history_env(), params, act, episodes, params.max_steps)
-    return [crossing_metrics(run(jax.random.key(seed), jnp.asarray(row)), params) for row in flat]
+    hypers = hypers or [None] * len(flat)
+    return [
+        crossing_metrics(run(jax.random.key(seed), (jnp.asarray(row), q)), params)
+        for row, q in zip(flat, hypers, strict=True)
+    ]
 
 
 def _seconds(value) -> str:

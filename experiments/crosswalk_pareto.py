@@ -34,11 +34,15 @@ from tqdm import tqdm  # noqa: E402
 
 from dcjax import checkpoint, dqn, sweep  # noqa: E402
 from dcjax.networks import zero_params  # noqa: E402
-from envs_jax import crosswalk as cw  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
 from experiments.common import machine, out_dir, positive_int, use_all_cores, write_json  # noqa: E402
-from experiments.crosswalk import time_to_cross  # noqa: E402
-from experiments.training import run_sweep, save_policies  # noqa: E402
+from experiments.training import (  # noqa: E402
+    SELECT_HELP,
+    SELECTIONS,
+    run_sweep,
+    save_policies,
+    with_selected,
+)
 
 PRESETS = {
     "full": {
@@ -97,27 +101,23 @@ def sample_configs(k: int, seed: int = SEARCH_SEED) -> list[dict]:
     ]
 
 
-def preset_for(name: str, configs: int | None = None) -> dict:
+def preset_for(name: str, configs: int | None = None, select: str = "best") -> dict:
+    """A preset's settings, with the number of sampled schedules and which network of each
+    run is kept (``experiments.training.SELECTIONS``)."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}: one of {sorted(PRESETS)}")
+    if select not in SELECTIONS:
+        raise ValueError(f"invalid select={select!r}: one of {SELECTIONS}")
     preset = json.loads(json.dumps(PRESETS[name]))
     if configs is not None:
         preset["configs"] = configs
-    return preset
+    return {**preset, "select": select}
 
 
 def _curve(metrics: dict, i: int) -> dict:
     return {
         "samples": [int(s) for s in metrics["samples"][i]],
         **{k: [float(v) for v in metrics[f"eval_rate_{k}"][i]] for k in cm.OUTCOMES},
-    }
-
-
-def _final(metrics: dict, i: int) -> dict:
-    params = cw.evaluation()
-    return {
-        **{k: float(metrics[f"eval_rate_{k}"][i, -1]) for k in cm.OUTCOMES},
-        "time_to_cross": time_to_cross(float(metrics["eval_length_success"][i, -1]), params),
     }
 
 
@@ -189,8 +189,10 @@ def summary(methods: dict) -> dict:
 # The experiment
 
 
-def run(out: Path, preset_name: str = "full", configs: int | None = None) -> dict:
-    preset = preset_for(preset_name, configs)
+def run(
+    out: Path, preset_name: str = "full", configs: int | None = None, select: str = "best"
+) -> dict:
+    preset = preset_for(preset_name, configs, select)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "pareto.json"
     search = sample_configs(preset["configs"])
@@ -270,8 +272,12 @@ def run(out: Path, preset_name: str = "full", configs: int | None = None) -> dic
         )
         wall = time.perf_counter() - t0
         _, network = cm.model(method, None if lo is None else lo[0])
+        flat, selected, scored = cm.chosen_metrics(
+            result, trainer, method, preset["select"], preset["episodes"], hp
+        )
+        extra = with_selected(extra, selected, len(seeds))
         paths = save_policies(
-            result, trainer, settings, out, f"pareto_{method}", network, extra, tags
+            result, trainer, settings, out, f"pareto_{method}", network, extra, tags, flat
         )
         runs = [
             {
@@ -279,7 +285,7 @@ def run(out: Path, preset_name: str = "full", configs: int | None = None) -> dic
                 **settings[i],
                 "seed": seeds[i],
                 "samples": samples,
-                **_final(result.metrics, i),
+                **scored[i],
                 "curve": _curve(result.metrics, i),
                 "checkpoint": str(Path(paths[i]).relative_to(out)),
                 "sweep_wall_time_s": wall,
@@ -409,8 +415,9 @@ def main(argv=None) -> None:
     parser.add_argument("--out", type=out_dir, required=True)
     parser.add_argument("--quick", action="store_true", help="the quick preset (minutes)")
     parser.add_argument("--configs", type=positive_int, default=None, help="sampled schedules")
+    parser.add_argument("--select", choices=SELECTIONS, default="best", help=SELECT_HELP)
     args = parser.parse_args(argv)
-    payload = run(args.out, "quick" if args.quick else "full", args.configs)
+    payload = run(args.out, "quick" if args.quick else "full", args.configs, args.select)
     print_summary(payload)
     print(f"wrote {args.out / 'pareto.json'} and {args.out / 'pareto.png'}")
 

@@ -48,7 +48,13 @@ from experiments.common import (
     use_all_cores,
     write_json,
 )
-from experiments.training import SELECTIONS, best_snapshots, run_sweep, save_policies
+from experiments.training import (
+    SELECT_HELP,
+    SELECTIONS,
+    best_snapshots,
+    run_sweep,
+    save_policies,
+)
 
 PAPER_SCORES = {  # the paper's bar chart (10 boats, 100 episodes)
     "random": 0.84,
@@ -161,6 +167,18 @@ def single_boat_network(params):
     return qmodel, network
 
 
+def rescore(trainer: dqn.Trainer, params, flat: np.ndarray, hypers: list | None = None):
+    """The greedy score of each row of ``flat`` (runs, P) on the trainer's number of evaluation
+    episodes of ``params`` from ``jax.random.key(0)``, new episodes for a chosen snapshot.
+    ``hypers``: each run's ``HParams.q`` (a correction's frozen prior and lambda), if any."""
+    config = trainer.config
+    act = lambda key, obs, theta: trainer.greedy(theta[0], obs, theta[1])
+    run = make_evaluator(Fisheries(), params, act, config.eval_episodes, config.eval_max_steps)
+    hypers = hypers or [None] * len(flat)
+    rows = zip(flat, hypers, strict=True)
+    return np.array([run(jax.random.key(0), (jax.numpy.asarray(r), q)).mean for r, q in rows])
+
+
 def single(
     seeds: int,
     budget: int,
@@ -195,9 +213,7 @@ def single(
     flat, selected = None, None
     if select == "best":
         flat, selected = best_snapshots(result)
-        act = lambda key, obs, theta: trainer.greedy(theta, obs, None)
-        run = make_evaluator(Fisheries(), params, act, config.eval_episodes, config.eval_max_steps)
-        scores = np.array([run(jax.random.key(0), jax.numpy.asarray(row)).mean for row in flat])
+        scores = rescore(trainer, params, flat)
     by_lr = {}
     for lr in lrs:
         rows = [i for i, s in enumerate(settings) if s["lr"] == lr]
@@ -314,6 +330,7 @@ def main(argv=None) -> None:
     f = sub.add_parser("figure", help="figure F1: every method on the 10-boat problem")
     f.add_argument("--quick", action="store_true", help="2 seeds, budgets / 5 (minutes)")
     f.add_argument("--seeds", type=positive_int, default=None, help="default: 5 (quick: 2)")
+    f.add_argument("--select", choices=SELECTIONS, default="best", help=SELECT_HELP)
     f.add_argument("--out", type=out_dir, required=True)
     r = sub.add_parser(
         "regularization",
@@ -343,7 +360,7 @@ def main(argv=None) -> None:
         from experiments.fisheries_f1 import ORDER, figure
 
         t0 = time.perf_counter()
-        payload = figure(args.out, args.quick, args.seeds)
+        payload = figure(args.out, args.quick, args.seeds, select=args.select)
         methods, paper = payload["methods"], payload["paper"]
         optimum = payload["references"]["dp_stationary"]
         print(f"{'method':<20}{'mean':>8}{'stderr':>8}{'paper':>8}{'% of DP':>9}")

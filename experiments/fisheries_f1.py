@@ -43,7 +43,14 @@ from dcjax.networks import per_agent_qmodel, zero_params  # noqa: E402
 from envs_jax.fisheries import Fisheries, multi_boat, single_boat  # noqa: E402
 from envs_jax.wrappers import GlobalReward  # noqa: E402
 from experiments.common import machine, mean_stderr, write_json  # noqa: E402
-from experiments.training import run_sweep, save_policies  # noqa: E402
+from experiments.fisheries import rescore  # noqa: E402
+from experiments.training import (  # noqa: E402
+    SELECTIONS,
+    chosen,
+    run_sweep,
+    save_policies,
+    with_selected,
+)
 
 PAPER = {
     "random": 0.84,
@@ -126,22 +133,51 @@ def single_network(local):
     return single_boat_network(local)[0]
 
 
+def config_for(preset: dict, samples: int, num_envs: int) -> dqn.DQNConfig:
+    """The fisheries learner of a preset for a run of ``samples``: its evaluation cadence and
+    whether its runs keep their best snapshot (``preset["select"]``, else the last network)."""
+    return dqn.fisheries_config(
+        samples,
+        num_envs=num_envs,
+        eval_every=preset["eval_every"],
+        keep_best=preset.get("select", "final") == "best",
+    )
+
+
+def chosen_scores(result, trainer, params, select: str, hparams=None):
+    """Each run's chosen network (``select``): its flat parameters and where it was taken
+    (None, None for the last ones), and its score: the final in-program evaluation for the
+    last network, 100 new episodes for a best snapshot (``experiments.fisheries.rescore``)."""
+    flat, selected = chosen(result, select)
+    if selected is None:
+        return None, None, result.final("eval_score")
+    runs = len(selected)
+    q = None if hparams is None else hparams.q
+    hypers = None if q is None else [jax.tree.map(lambda x, i=i: x[i], q) for i in range(runs)]
+    return flat, selected, rescore(trainer, params, flat, hypers)
+
+
 def single_networks(preset: dict, num_envs: int, seeds: list[int], out: Path, name: str):
     """Train (or resume) the single-boat network of every seed on the local problem; save
-    them. Returns (Q-model, sweep result, params per seed, wall time)."""
+    the chosen ones (``preset["select"]``, else the last). Returns (Q-model, their scores on
+    the local problem, params per seed, wall time)."""
     local = single_boat()
     single_q = single_network(local)
-    cfg = dqn.fisheries_config(preset["single"], num_envs=num_envs, eval_every=preset["eval_every"])
-    trainer = dqn.make_train(cfg, Fisheries(), single_q, local)
+    trainer = dqn.make_train(
+        config_for(preset, preset["single"], num_envs), Fisheries(), single_q, local
+    )
     hp = sweep.stack([dqn.FISHERIES_HPARAMS] * len(seeds))
     settings = [{"seed": s} for s in seeds]
     t0 = time.perf_counter()
     res = run_sweep(trainer, seeds, hp, settings, out, name)
     wall = time.perf_counter() - t0
     network = {"method": "single_boat", "hidden": list(dqn.FISHERIES_HIDDEN)}
-    save_policies(res, trainer, settings, out, name, network)
-    params = [trainer.unravel(jnp.asarray(f)) for f in np.asarray(res.state.params)]
-    return single_q, res, params, wall
+    flat, selected, scores = chosen_scores(res, trainer, local, preset.get("select", "final"))
+    extra = with_selected(None, selected, len(seeds))
+    save_policies(res, trainer, settings, out, name, network, extra, flat_params=flat)
+    flat = np.asarray(res.state.params if flat is None else flat)
+    params = [trainer.unravel(jnp.asarray(f)) for f in flat]
+    return single_q, scores, params, wall
 
 
 def per_boat_single_q(single_q):
@@ -170,13 +206,21 @@ def correction_hparams(lam: float, lo=None) -> dqn.HParams:
 
 
 def figure(
-    out: Path, quick: bool = False, seeds: int | None = None, preset_name: str | None = None
+    out: Path,
+    quick: bool = False,
+    seeds: int | None = None,
+    preset_name: str | None = None,
+    select: str = "best",
 ) -> dict:
-    """Run (or resume) F1; ``preset_name`` ("full", "quick", "tiny") overrides ``quick``."""
+    """Run (or resume) F1; ``preset_name`` ("full", "quick", "tiny") overrides ``quick``.
+    ``select``: which network of each learned run is kept, saved and scored
+    (``experiments.training.SELECTIONS``)."""
     preset_name = preset_name or ("quick" if quick else "full")
     if preset_name not in PRESETS:
         raise ValueError(f"unknown preset {preset_name!r}: one of {sorted(PRESETS)}")
-    preset = dict(PRESETS[preset_name])
+    if select not in SELECTIONS:
+        raise ValueError(f"invalid select={select!r}: one of {SELECTIONS}")
+    preset = {**PRESETS[preset_name], "select": select}
     if seeds is not None:
         preset["seeds"] = seeds
     path = out / "fisheries.json"
@@ -232,12 +276,8 @@ def figure(
     # (whose output layers start at zero, so a correction starts from its low-fidelity policy).
     per_boat = per_agent_qmodel(obs0, n, n_actions, dqn.FISHERIES_HIDDEN)
     delta_net = per_agent_qmodel(obs0, n, n_actions, dqn.FISHERIES_HIDDEN, zero_head=True)
-    correction_cfg = dqn.fisheries_config(
-        preset["correction"], num_envs=num_envs, eval_every=preset["eval_every"]
-    )
-    dqn_cfg = dqn.fisheries_config(
-        preset["dqn"], num_envs=num_envs, eval_every=preset["eval_every"]
-    )
+    correction_cfg = config_for(preset, preset["correction"], num_envs)
+    dqn_cfg = config_for(preset, preset["dqn"], num_envs)
     # The corrections: of each seed's own frozen single network (max-sum prior) and of the DP
     # Q-table of the local problem (model-based prior), each without and with the
     # regulariser; one program, as the prior and lambda are hyperparameters.
@@ -320,10 +360,16 @@ def figure(
         for j, (method, _, samples, extra_wall) in enumerate(pending):
             part = res.select(list(range(j * len(run_seeds), (j + 1) * len(run_seeds))))
             network = {"method": method, "hidden": list(dqn.FISHERIES_HIDDEN), "boats": n}
-            save_policies(part, trainer, settings, out, f"f1_{method}", network)
-            results[method] = _summary(
-                part.final("eval_score"), samples, extra_wall + wall, optimum
+            rows = slice(j * len(run_seeds), (j + 1) * len(run_seeds))
+            hp_part = jax.tree.map(lambda x, rows=rows: x[rows], hp)
+            flat, selected, scores = chosen_scores(part, trainer, params, preset["select"], hp_part)
+            extra = with_selected(None, selected, len(run_seeds))
+            save_policies(
+                part, trainer, settings, out, f"f1_{method}", network, extra, flat_params=flat
             )
+            results[method] = _summary(scores, samples, extra_wall + wall, optimum)
+            if selected is not None:
+                results[method]["selected_at"] = [s["samples"] for s in selected]
             results[method]["curve_mean"] = np.mean(part.metrics["eval_score"], axis=0).tolist()
             results[method]["curve_samples"] = part.metrics["samples"][0].tolist()
         save(refs)
@@ -350,12 +396,12 @@ def figure(
 
     single_params = None
     if any(m not in results for m in ("max_sum", *CORRECTED_SINGLE)):
-        _, single_res, single_params, single_wall = single_networks(
+        _, single_scores, single_params, single_wall = single_networks(
             preset, num_envs, run_seeds, out, "f1_single"
         )
         # The local problem's own score (its DP optimum is 13.864), for reference.
         results["single_network_local_score"] = _summary(
-            single_res.final("eval_score"), preset["single"], single_wall, optimum
+            single_scores, preset["single"], single_wall, optimum
         )
     if "max_sum" not in results:
         t0 = time.perf_counter()

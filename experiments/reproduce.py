@@ -25,6 +25,7 @@ import jax
 from experiments import budget, crosswalk_curves, crosswalk_pareto, fisheries_f1, policy_slices
 from experiments import crosswalk_methods as cm
 from experiments.common import machine, out_dir, positive_int, use_all_cores, write_json
+from experiments.training import SELECT_HELP, SELECTIONS
 
 STAGES = ("f1", "f2", "f3", "f4", "f5")
 PRESETS = ("full", "quick", "tiny")
@@ -47,24 +48,29 @@ def run(
     preset: str = "full",
     configs: int | None = None,
     compile_cache: Path | None | bool = True,
+    select: str = "best",
 ) -> Path:
     """Run (or resume) F1-F5 into ``out`` and write the report. ``compile_cache``: True for
-    ``out/jax_cache``, a folder, or False."""
+    ``out/jax_cache``, a folder, or False. ``select``: which network of every trained run is
+    kept, saved and scored (``experiments.training.SELECTIONS``)."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}: one of {PRESETS}")
+    if select not in SELECTIONS:
+        raise ValueError(f"invalid select={select!r}: one of {SELECTIONS}")
     out.mkdir(parents=True, exist_ok=True)
     if compile_cache:
         enable_compile_cache(out / "jax_cache" if compile_cache is True else Path(compile_cache))
     log_path = out / "reproduce.json"
     log = json.loads(log_path.read_text()) if log_path.exists() else {}
-    if log.get("preset") != preset or log.get("configs") != configs:
-        log = {"preset": preset, "configs": configs, "stages": {}}
+    settings = {"preset": preset, "configs": configs, "select": select}
+    if any(log.get(k) != v for k, v in settings.items()):
+        log = {**settings, "stages": {}}
     jobs = {
-        "f1": lambda: fisheries_f1.figure(out, preset_name=preset),
-        "f2": lambda: crosswalk_pareto.run(out, preset, configs),
+        "f1": lambda: fisheries_f1.figure(out, preset_name=preset, select=select),
+        "f2": lambda: crosswalk_pareto.run(out, preset, configs, select),
         "f3": lambda: crosswalk_curves.run(out),
         "f4": lambda: policy_slices.run(out),
-        "f5": lambda: budget.run(out, preset),
+        "f5": lambda: budget.run(out, preset, select),
     }
     for stage in STAGES:
         entry = log["stages"].setdefault(stage, {"wall_time_s": 0.0, "done": False})
@@ -388,6 +394,7 @@ def main(argv=None) -> None:
     parser.add_argument("--quick", action="store_true", help="the quick preset (minutes)")
     parser.add_argument("--preset", choices=PRESETS, default=None, help="overrides --quick")
     parser.add_argument("--configs", type=positive_int, default=None, help="F2 schedules")
+    parser.add_argument("--select", choices=SELECTIONS, default="best", help=SELECT_HELP)
     parser.add_argument(
         "--compile-cache",
         type=Path,
@@ -401,7 +408,7 @@ def main(argv=None) -> None:
     preset = args.preset or ("quick" if args.quick else "full")
     t0 = time.perf_counter()
     cache = False if args.no_compile_cache else (args.compile_cache or True)
-    report = run(args.out, preset, args.configs, cache)
+    report = run(args.out, preset, args.configs, cache, args.select)
     print(f"wrote {report} ({time.perf_counter() - t0:.0f} s in this invocation)")
 
 

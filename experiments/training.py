@@ -22,6 +22,11 @@ from dcjax.dqn import HParams, Trainer
 # (the evaluation configuration's episodes, every eval_every samples), ties going to the later
 # network as there ("DQNConfig.keep_best").
 SELECTIONS = ("final", "best")
+SELECT_HELP = (
+    "the network of each run kept, saved and scored: the snapshot of its best in-program "
+    "evaluation, scored again on new episodes (default, as the paper's released DQN code), or "
+    "its last one"
+)
 
 
 def run_sweep(
@@ -118,3 +123,19 @@ def best_snapshots(result: sweep.SweepResult) -> tuple[np.ndarray, list[dict]]:
             {"chunk": int(chunks[0]), "samples": int(at), "score": float(best.score[i])}
         )
     return np.asarray(best.params), selected
+
+
+def chosen(result: sweep.SweepResult, select: str) -> tuple[np.ndarray | None, list | None]:
+    """The networks ``select`` picks (``SELECTIONS``): ``(None, None)`` for the last ones (the
+    final parameters), else :func:`best_snapshots`."""
+    if select not in SELECTIONS:
+        raise ValueError(f"invalid select={select!r}: one of {SELECTIONS}")
+    return (None, None) if select == "final" else best_snapshots(result)
+
+
+def with_selected(extra: dict | list[dict] | None, selected: list | None, runs: int):
+    """``save_policies``' ``extra`` with each run's ``selected`` snapshot record added."""
+    if selected is None:
+        return extra
+    base = extra if isinstance(extra, list) else [extra or {}] * runs
+    return [{**e, "selected": s} for e, s in zip(base, selected, strict=True)]

@@ -15,6 +15,7 @@ import jax
 import numpy as np
 import pytest
 
+from dcjax import checkpoint
 from envs_jax import crosswalk as cw
 from experiments import crosswalk_curves, crosswalk_pareto, policy_slices, reproduce
 from experiments.crosswalk_methods import load_q
@@ -186,7 +187,24 @@ def test_report_structure_and_sane_numbers(reproduced):
             assert r["time_to_cross"] is None or 0 < r["time_to_cross"] <= 50
             assert {"seed", "exploration_fraction", "eps_end", "samples"} <= set(r)
             assert 0 <= r["exploration_fraction"] <= 0.9 and 0 <= r["eps_end"] <= 0.1
+    # Every trained network is its run's best snapshot (the default --select best), scored
+    # again on new episodes; the in-program evaluation that chose it is kept beside.
+    assert pareto["settings"]["preset"]["select"] == "best"
+    for method in ("single", "maxsum_correction", "maxmin_correction", "dqn"):
+        for r in pareto["methods"][method]["runs"]:
+            at = r["curve"]["samples"].index(r["selected_at"])
+            for k in ("crash", "success", "timeout"):
+                assert r["in_program"][k] == pytest.approx(r["curve"][k][at], abs=1e-6)
+            config = checkpoint.read_config(a / r["checkpoint"])
+            assert config["selected"]["samples"] == r["selected_at"], method
     budget = json.loads((a / "budget.json").read_text())
+    for name, record in budget["results"].items():
+        if name.split("@")[0] in ("maxmin_correction", "dqn", "vdn"):
+            for p in record["per_seed"]:
+                assert 0 < p["selected_at"] <= record.get("correction_samples", record["samples"])
+    fisheries = json.loads((a / "fisheries.json").read_text())["methods"]
+    for method in ("max_sum_correction", "dp_correction", "decomposed_dqn", "vdn"):
+        assert len(fisheries[method]["selected_at"]) == 2, method
     for method, c in budget["curves"].items():
         assert c["budgets"] == budget["settings"]["preset"]["budgets"], method
         assert all(0 <= m <= 1 for m in c["mean"]) and all(e >= 0 for e in c["stderr"])
