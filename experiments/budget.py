@@ -1,5 +1,5 @@
 """Figure F5: success rate against the training budget (``python -m experiments.budget --out
-DIR [--quick]``).
+DIR [--quick] [--select final]``).
 
 For each budget B (samples in total, whatever the method does with them), 5 seeds each:
 
@@ -10,9 +10,11 @@ For each budget B (samples in total, whatever the method does with them), 5 seed
 * VDN, B samples.
 
 Success rate over 1000 episodes of the evaluation configuration, mean over seeds with the
-standard error across seeds. Exploration schedules are the paper's best (fraction / final
-epsilon): single network and DQN 0.5 / 0.01, correction 0.0 / 0.01; VDN uses DQN's. The
-paper does not say which schedules its budget study used.
+standard error across seeds. Each trained network is its run's best in-program snapshot within
+its budget (``--select best``, the default, as the paper's released code), scored on new
+episodes; ``--select final`` keeps the last network. Exploration schedules are the paper's
+best (fraction / final epsilon): single network and DQN 0.5 / 0.01, correction 0.0 / 0.01;
+VDN uses DQN's. The paper does not say which schedules its budget study used.
 
 All budgets of a method run the same compiled program (the schedule length is a run
 hyperparameter), one vmapped sweep of the seeds per budget. Results go to ``DIR/budget.json``

@@ -1,12 +1,16 @@
 """Figure F2: Pareto frontiers of the crosswalk methods over a random search of the exploration
-schedule (``python -m experiments.crosswalk_pareto --out DIR [--quick] [--configs K]``).
+schedule (``python -m experiments.crosswalk_pareto --out DIR [--quick] [--configs K]
+[--select final]``).
 
 Each of K sampled configurations (exploration fraction ~ U[0, 0.9], final epsilon ~
 U[0, 0.1]) trains the single-pedestrian network, the max-sum and max-min corrections on top of
 *that* network, and DQN on the full problem. All K runs of a method are one vmapped program.
 Every policy is evaluated on the evaluation configuration (1000 episodes, greedy): collision
 rate and mean time to cross. The decompositions (max-sum, max-min of each single network) are
-evaluated without training on the full problem.
+evaluated without training on the full problem. Every trained network is its run's best
+in-program snapshot (``--select best``, the default, as the paper's released code; the
+evaluation that chose it is biased upwards, so the figure scores it on new episodes, those of
+``crosswalk evaluate --checkpoint``); ``--select final`` keeps each run's last network.
 
 Writes ``DIR/pareto.json`` (one record per policy: method, config, seed, hyperparameters,
 samples, metrics, in-training evaluation curve, checkpoint, wall time) after every method, so

@@ -16,6 +16,8 @@ score, the sum over seasons of the mean individual reward):
   without and with the regulariser;
 * the DP optima (best stationary and best time-aware policy) as reference lines.
 
+Each learned network is its run's best in-program snapshot, scored again on 100 new episodes
+(``select="best"``, the default, as the paper's released code; ``"final"``: the last network).
 Learned methods run 5 seeds each, all seeds of a method in one program; the four corrections
 (two priors, two lambdas) are one program too, as their prior and lambda are hyperparameters,
 and the baselines and max-sum share one evaluator. Results are written to

@@ -8,6 +8,10 @@ here. Each experiment keeps its JSON and PNG in DIR and saves every trained netw
 progress) and gives the same report. Compiled programs are cached in ``DIR/jax_cache`` so a
 resumed run does not compile again.
 
+Every trained network is its run's best in-program snapshot, scored again on new episodes, as
+the paper's released code kept its best evaluated network (``--select best``, the default;
+``--select final`` keeps each run's last network, as this project did before).
+
 Presets: ``full`` (the paper's budgets), ``--quick`` (minutes, reduced budgets and seeds),
 ``--preset tiny`` (seconds of training, for tests only).
 """
@@ -29,6 +33,12 @@ from experiments.training import SELECT_HELP, SELECTIONS
 
 STAGES = ("f1", "f2", "f3", "f4", "f5")
 PRESETS = ("full", "quick", "tiny")
+SELECTED = {  # which network of each trained run the report's numbers are of
+    "best": "Every trained network is its run's best in-program snapshot (`--select best`, as "
+    "the paper's released code kept its best evaluated network), scored again on new episodes.",
+    "final": "Every trained network is its run's last one (`--select final`), scored by its "
+    "last in-program evaluation.",
+}
 TIMING = "## Timing"  # the report's last section: the only part that differs between runs
 
 
@@ -365,6 +375,8 @@ def render_report(out: Path, log: dict) -> str:
         f"Preset `{log['preset']}`. Our numbers are measured in this project's environments, "
         "beside the paper's (measured in theirs); nothing is tuned to match. Collision and "
         "success rates and times to cross are on the crosswalk evaluation configuration.",
+        "",
+        SELECTED[log.get("select", "final")],
         "",
     ]
     for section in (f1_section, f2_section, f3_section, f4_section, f5_section):
