@@ -138,8 +138,8 @@ def run(out: Path, preset_name: str = "full", select: str = "best") -> dict:
 
     def sweep_budget(method, trainer, budget, schedule, lo=None, extra=None):
         """One budget of a method: all seeds in one program, sharing the method's compile.
-        Returns the sweep, its wall time, the chosen networks' checkpoints and their metrics
-        (``cm.chosen_metrics``; the single networks are scored by their decomposition)."""
+        Returns its wall time, the chosen networks' checkpoints and their metrics
+        (``cm.chosen_metrics``; None for the single networks, scored by their decomposition)."""
         fraction, eps_end = schedule
         hp = sweep.stack(
             [
