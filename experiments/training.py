@@ -12,15 +12,15 @@ import numpy as np
 from dcjax import checkpoint, sweep
 from dcjax.dqn import HParams, Trainer
 
-# Which network of a run a training command saves and scores. "best", the single commands'
-# default, is what the paper's released code did: its crosswalk training script (with
+# Which network of a run a command saves and scores. "best", the default of every training
+# command, is what the paper's released code did: its crosswalk training script (with
 # DeepCorrections.jl, on DeepQLearning.jl) ran DeepQLearning.jl's training loop with
 # verbose=true, which saves the network whenever its latest evaluation (the mean undiscounted
 # return of 100 greedy episodes of the training environment, every eval_freq = 10k samples)
-# scores at least the best so far (checked every save_freq = 5k samples after train_start), and
-# restores the saved network at the end. Here the evaluation is the command's in-program one
-# (the evaluation configuration's episodes, every eval_every samples), ties going to the later
-# network as there ("DQNConfig.keep_best").
+# scores at least the best so far (checked every save_freq = 5k samples after train_start; 10k
+# in another version of the script), and restores the saved network at the end. Here the
+# evaluation is the command's in-program one (the evaluation configuration's episodes, every
+# eval_every samples), ties going to the later network as there ("DQNConfig.keep_best").
 SELECTIONS = ("final", "best")
 SELECT_HELP = (
     "the network of each run kept, saved and scored: the snapshot of its best in-program "
