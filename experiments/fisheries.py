@@ -16,9 +16,10 @@ of its best in-program evaluation is saved and scored, on 100 new episodes (``--
 the default, as the paper's released DQN code restored its best network); ``--select final``
 keeps the last network instead.
 
-``python -m experiments.fisheries regularization --out DIR [--quick] [--lambdas ...]``: chooses
-lambda of the regularised max-sum correction of F1 on held-out seeds (100-104), one sweep over
-lambda x seeds. Writes ``DIR/fisheries_regularization.json``.
+``python -m experiments.fisheries regularization --out DIR [--quick] [--lambdas ...]
+[--select final]``: chooses lambda of the regularised max-sum correction of F1 on held-out seeds
+(100-104), one sweep over lambda x seeds, picking the networks as the figure does. Writes
+``DIR/fisheries_regularization.json``.
 
 ``python -m experiments.fisheries figure [--quick] --out DIR``: figure F1
 (``experiments/fisheries_f1.py``).
@@ -338,6 +339,7 @@ def main(argv=None) -> None:
     )
     r.add_argument("--quick", action="store_true", help="the quick preset's budgets")
     r.add_argument("--lambdas", type=float, nargs="+", default=None)
+    r.add_argument("--select", choices=SELECTIONS, default="best", help=SELECT_HELP)
     r.add_argument("--out", type=out_dir, required=True)
     args = parser.parse_args(argv)
     if args.command == "regularization":
@@ -345,7 +347,10 @@ def main(argv=None) -> None:
 
         try:
             payload = select_regularization(
-                args.out, "quick" if args.quick else "full", lambdas=tuple(args.lambdas or LAMBDAS)
+                args.out,
+                "quick" if args.quick else "full",
+                lambdas=tuple(args.lambdas or LAMBDAS),
+                select=args.select,
             )
         except ValueError as err:  # invalid lambdas, checked before anything is compiled
             parser.error(str(err))

@@ -431,6 +431,7 @@ def select_regularization(
     preset_name: str = "full",
     seeds: tuple[int, ...] = SELECTION_SEEDS,
     lambdas: tuple[float, ...] = LAMBDAS,
+    select: str = "best",
 ) -> dict:
     """Choose lambda of the regularised max-sum correction on held-out seeds.
 
@@ -438,12 +439,19 @@ def select_regularization(
     correction over ``lambdas`` x ``seeds`` at the preset's budgets (all runs in one vmapped
     program). Writes ``DIR/fisheries_regularization.json``: per lambda the per-seed scores, mean
     and standard error; the best lambda by mean. Prints nothing; the caller reports.
+
+    ``select`` picks the networks as the figure does (``figure``): ``"best"``, each run's best
+    snapshot of the preset's evaluations, scored on new episodes; ``"final"``, the last
+    networks, the corrections evaluated once at the end (the procedure that chose
+    ``REGULARIZATION``).
     """
     if preset_name not in PRESETS:
         raise ValueError(f"unknown preset {preset_name!r}: one of {sorted(PRESETS)}")
     if not lambdas or min(lambdas) < 0:
         raise ValueError(f"lambdas must be a non-empty list of values >= 0, got {lambdas}")
-    preset = PRESETS[preset_name]
+    if select not in SELECTIONS:
+        raise ValueError(f"invalid select={select!r}: one of {SELECTIONS}")
+    preset = {**PRESETS[preset_name], "select": select}
     num_envs = preset.get("num_envs", NUM_ENVS)
     seeds = list(seeds)
     t0 = time.perf_counter()
@@ -454,9 +462,8 @@ def select_regularization(
         obs0, params.n_boats, len(params.actions), dqn.FISHERIES_HIDDEN, zero_head=True
     )
     corrected = swept_correction(per_boat_single_q(single_q), delta_net, single_params[0])
-    cfg = dqn.fisheries_config(
-        preset["correction"], num_envs=num_envs, eval_every=preset["correction"]
-    )
+    every = {"final": {"eval_every": preset["correction"]}, "best": {}}[select]
+    cfg = config_for({**preset, **every}, preset["correction"], num_envs)
     trainer = dqn.make_train(cfg, env, corrected, params)
     runs = [(lam, i) for lam in lambdas for i in range(len(seeds))]
     hp = sweep.stack([correction_hparams(lam, single_params[i]) for lam, i in runs])
@@ -472,7 +479,7 @@ def select_regularization(
         resume_state=False,
         mode="vmap",
     )
-    scores = np.asarray(res.final("eval_score"))
+    _, _, scores = chosen_scores(res, trainer, params, select, hp)
     by_lambda = {}
     for lam in lambdas:
         picked = [float(scores[j]) for j, (lam_j, _) in enumerate(runs) if lam_j == lam]
@@ -490,7 +497,8 @@ def select_regularization(
             "preset": preset_name,
             "seeds": seeds,
             "lambdas": list(lambdas),
-            "method": "max-sum correction, individual rewards, w = 1, final greedy evaluation",
+            "method": "max-sum correction, individual rewards, w = 1, greedy evaluation",
+            "select": select,
             "wall_time_s": time.perf_counter() - t0,
             "machine": machine(),
         },

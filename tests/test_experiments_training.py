@@ -162,3 +162,16 @@ def test_results_record_the_cpus_model_and_vector_extensions():
         "isa": ["sse4_2", "avx", "avx2", "fma", "avx512f", "avx512bw"],
     }
     assert "cpu" in machine()
+
+
+def test_regularization_choice_refuses_bad_arguments_before_training(tmp_path):
+    # Its run (a 10-boat program, about 50 s here) is left to the command itself.
+    from experiments import fisheries_f1
+
+    with pytest.raises(ValueError, match="lambdas"):
+        fisheries_f1.select_regularization(tmp_path, "tiny", lambdas=(-1.0,))
+    with pytest.raises(ValueError, match="select"):
+        fisheries_f1.select_regularization(tmp_path, "tiny", select="last")
+    with pytest.raises(ValueError, match="preset"):
+        fisheries_f1.select_regularization(tmp_path, "huge")
+    assert not list(tmp_path.iterdir())
