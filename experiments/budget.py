@@ -39,9 +39,11 @@ from dcjax import checkpoint, sweep  # noqa: E402
 from dcjax.networks import zero_params  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
 from experiments.common import machine, mean_stderr, out_dir, use_all_cores, write_json  # noqa: E402
+from experiments.crosswalk import chosen_metrics  # noqa: E402
 from experiments.training import (  # noqa: E402
     SELECT_HELP,
     SELECTIONS,
+    check_select,
     chosen,
     run_sweep,
     save_policies,
@@ -89,8 +91,7 @@ def preset_for(name: str, select: str = "best") -> dict:
     (``experiments.training.SELECTIONS``)."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}: one of {sorted(PRESETS)}")
-    if select not in SELECTIONS:
-        raise ValueError(f"invalid select={select!r}: one of {SELECTIONS}")
+    check_select(select)
     preset = {**json.loads(json.dumps(PRESETS[name])), "select": select}
     if any(b <= preset["correction"] for b in preset["budgets"]):
         raise ValueError("every budget must exceed the correction's samples")
@@ -139,7 +140,8 @@ def run(out: Path, preset_name: str = "full", select: str = "best") -> dict:
     def sweep_budget(method, trainer, budget, schedule, lo=None, extra=None):
         """One budget of a method: all seeds in one program, sharing the method's compile.
         Returns its wall time, the chosen networks' checkpoints and their metrics
-        (``cm.chosen_metrics``; None for the single networks, scored by their decomposition)."""
+        (``crosswalk.chosen_metrics``; None for the single networks, which are scored by
+        their decomposition)."""
         fraction, eps_end = schedule
         hp = sweep.stack(
             [
@@ -168,8 +170,8 @@ def run(out: Path, preset_name: str = "full", select: str = "best") -> dict:
             flat, selected = chosen(result, preset["select"])
             scored = None
         else:
-            flat, selected, scored = cm.chosen_metrics(
-                result, trainer, method, preset["select"], episodes, hp
+            flat, selected, scored = chosen_metrics(
+                result, trainer, cm.evaluation_params(method), preset["select"], episodes, hp
             )
         paths = save_policies(
             result,

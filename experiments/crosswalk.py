@@ -50,7 +50,15 @@ from experiments.common import (
     use_all_cores,
     write_json,
 )
-from experiments.training import SELECTIONS, best_snapshots, run_sweep, save_policies
+from experiments.training import (
+    SELECTIONS,
+    check_select,
+    chosen,
+    run_hypers,
+    run_sweep,
+    save_policies,
+    with_selected,
+)
 
 CONFIGS = {"train": cw.train, "eval": cw.evaluation}
 
@@ -200,8 +208,7 @@ def single(
     of ``evaluate --checkpoint`` with its default seed 0), since the score it was chosen by is
     biased upwards by the choice. ``"final"``: the last one, scored by its in-program
     evaluation."""
-    if select not in SELECTIONS:
-        raise ValueError(f"invalid select={select!r}: one of {SELECTIONS}")
+    check_select(select)
     train_params, eval_params = cw.single_pedestrian("train"), cw.single_pedestrian("eval")
     env, qmodel, network = network_for(train_params, dqn.CROSSWALK_HIDDEN["single"])
     network = {**network, "method": "single"}  # so that `evaluate` and `render` reload it
@@ -213,21 +220,9 @@ def single(
     t0 = time.perf_counter()
     result = run_sweep(trainer, run_seeds, hparams, settings, out, "crosswalk_single")
     wall = time.perf_counter() - t0
-    flat, selected = None, None
-    if select == "final":
-        last = result.metrics["samples"].shape[1] - 1
-        per_seed = [learned_metrics(result.metrics, i, last, eval_params) for i in range(seeds)]
-    else:
-        flat, selected = best_snapshots(result)
-        fresh = rescore(trainer, flat, eval_params, config.eval_episodes)
-        per_seed = [
-            {
-                **m,
-                "selected_at": s["samples"],
-                "in_program": learned_metrics(result.metrics, i, s["chunk"], eval_params),
-            }
-            for i, (m, s) in enumerate(zip(fresh, selected, strict=True))
-        ]
+    flat, selected, per_seed = chosen_metrics(
+        result, trainer, eval_params, select, config.eval_episodes
+    )
     summary = {}
     for key in ("crash", "success", "timeout", "time_to_cross"):
         summary[key] = mean_stderr([m[key] for m in per_seed if m[key] is not None])
@@ -246,7 +241,7 @@ def single(
         out,
         "crosswalk_single",
         network,
-        env_note if selected is None else [{**env_note, "selected": s} for s in selected],
+        with_selected(env_note, selected, seeds),
         flat_params=flat,
     )
     payload = {
@@ -298,6 +293,37 @@ def rescore(
         crossing_metrics(run(jax.random.key(seed), (jnp.asarray(row), q)), params)
         for row, q in zip(flat, hypers, strict=True)
     ]
+
+
+def chosen_metrics(
+    result,
+    trainer: dqn.Trainer,
+    params: cw.CrosswalkParams,
+    select: str,
+    episodes: int,
+    hparams=None,
+):
+    """Each run's chosen network (``select``, ``experiments.training.SELECTIONS``): its flat
+    parameters (None for the last ones), where it was taken (None likewise) and its crossing
+    metrics on ``params``, its evaluation configuration. The last network is scored by its
+    final in-program evaluation; a best snapshot by ``episodes`` new episodes (those of
+    ``evaluate --checkpoint``), with the in-program metrics that chose it beside.
+    ``hparams``: the runs' stacked HParams, whose ``q`` a correction's network needs."""
+    runs = result.metrics["samples"].shape[0]
+    flat, selected = chosen(result, select)
+    if selected is None:
+        last = result.metrics["samples"].shape[1] - 1
+        return None, None, [learned_metrics(result.metrics, i, last, params) for i in range(runs)]
+    fresh = rescore(trainer, flat, params, episodes, hypers=run_hypers(hparams, runs))
+    metrics = [
+        {
+            **m,
+            "selected_at": s["samples"],
+            "in_program": learned_metrics(result.metrics, i, s["chunk"], params),
+        }
+        for i, (m, s) in enumerate(zip(fresh, selected, strict=True))
+    ]
+    return flat, selected, metrics
 
 
 def _seconds(value) -> str:

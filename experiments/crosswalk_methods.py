@@ -33,11 +33,8 @@ from experiments.crosswalk import (
     crossing_metrics,
     example_observation,
     history_env,
-    learned_metrics,
     network_for,
-    rescore,
 )
-from experiments.training import chosen
 
 FUSIONS = {"maxsum": "sum", "maxmin": "min"}
 CORRECTION_WEIGHT = 0.1  # w of the released experiments
@@ -135,33 +132,6 @@ def learner_config(preset: dict, samples: int) -> dqn.DQNConfig:
 def evaluation_params(method: str) -> cw.CrosswalkParams:
     """The evaluation configuration of a method's problem."""
     return cw.single_pedestrian("eval") if method == "single" else cw.evaluation()
-
-
-def chosen_metrics(result, trainer, method: str, select: str, episodes: int, hparams=None):
-    """Each run's chosen network (``select``, ``experiments.training.SELECTIONS``): its flat
-    parameters (None for the last ones), where it was taken (None likewise) and its crossing
-    metrics on the evaluation configuration. The last network is scored by its final
-    in-program evaluation; a best snapshot by ``episodes`` new episodes (those of
-    ``crosswalk evaluate --checkpoint``), with the in-program metrics that chose it beside.
-    ``hparams``: the runs' stacked HParams, whose ``q`` a correction's network needs."""
-    params = evaluation_params(method)
-    runs = result.metrics["samples"].shape[0]
-    flat, selected = chosen(result, select)
-    if selected is None:
-        last = result.metrics["samples"].shape[1] - 1
-        return None, None, [learned_metrics(result.metrics, i, last, params) for i in range(runs)]
-    q = None if hparams is None or hparams.q is None else hparams.q
-    hypers = None if q is None else [jax.tree.map(lambda x, i=i: x[i], q) for i in range(runs)]
-    fresh = rescore(trainer, flat, params, episodes, hypers=hypers)
-    metrics = [
-        {
-            **m,
-            "selected_at": s["samples"],
-            "in_program": learned_metrics(result.metrics, i, s["chunk"], params),
-        }
-        for i, (m, s) in enumerate(zip(fresh, selected, strict=True))
-    ]
-    return flat, selected, metrics
 
 
 def hparams(fraction: float, eps_end: float, lo: Any = None, **kw) -> dqn.HParams:

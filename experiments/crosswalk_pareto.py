@@ -40,9 +40,11 @@ from dcjax import checkpoint, dqn, sweep  # noqa: E402
 from dcjax.networks import zero_params  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
 from experiments.common import machine, out_dir, positive_int, use_all_cores, write_json  # noqa: E402
+from experiments.crosswalk import chosen_metrics  # noqa: E402
 from experiments.training import (  # noqa: E402
     SELECT_HELP,
     SELECTIONS,
+    check_select,
     run_sweep,
     save_policies,
     with_selected,
@@ -110,8 +112,7 @@ def preset_for(name: str, configs: int | None = None, select: str = "best") -> d
     run is kept (``experiments.training.SELECTIONS``)."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}: one of {sorted(PRESETS)}")
-    if select not in SELECTIONS:
-        raise ValueError(f"invalid select={select!r}: one of {SELECTIONS}")
+    check_select(select)
     preset = json.loads(json.dumps(PRESETS[name]))
     if configs is not None:
         preset["configs"] = configs
@@ -276,8 +277,8 @@ def run(
         )
         wall = time.perf_counter() - t0
         _, network = cm.model(method, None if lo is None else lo[0])
-        flat, selected, scored = cm.chosen_metrics(
-            result, trainer, method, preset["select"], preset["episodes"], hp
+        flat, selected, scored = chosen_metrics(
+            result, trainer, cm.evaluation_params(method), preset["select"], preset["episodes"], hp
         )
         extra = with_selected(extra, selected, len(seeds))
         paths = save_policies(

@@ -52,9 +52,12 @@ from experiments.common import (
 from experiments.training import (
     SELECT_HELP,
     SELECTIONS,
-    best_snapshots,
+    check_select,
+    chosen,
+    run_hypers,
     run_sweep,
     save_policies,
+    with_selected,
 )
 
 PAPER_SCORES = {  # the paper's bar chart (10 boats, 100 episodes)
@@ -180,6 +183,17 @@ def rescore(trainer: dqn.Trainer, params, flat: np.ndarray, hypers: list | None 
     return np.array([run(jax.random.key(0), (jax.numpy.asarray(r), q)).mean for r, q in rows])
 
 
+def chosen_scores(result, trainer: dqn.Trainer, params, select: str, hparams=None):
+    """Each run's chosen network (``select``, ``experiments.training.SELECTIONS``): its flat
+    parameters and where it was taken (None, None for the last ones), and its score: the final
+    in-program evaluation for the last network, new episodes for a best snapshot
+    (:func:`rescore`). ``hparams``: the runs' stacked HParams (a correction's ``q``)."""
+    flat, selected = chosen(result, select)
+    if selected is None:
+        return None, None, result.final("eval_score")
+    return flat, selected, rescore(trainer, params, flat, run_hypers(hparams, len(selected)))
+
+
 def single(
     seeds: int,
     budget: int,
@@ -197,8 +211,7 @@ def single(
     ``DQNConfig.keep_best``; ``training.py``'s ``SELECTIONS`` has why), scored again on 100
     new episodes (from ``jax.random.key(0)``), since the score it was chosen by is biased
     upwards by the choice; ``"final"``, the last one, by its in-program evaluation."""
-    if select not in SELECTIONS:
-        raise ValueError(f"invalid select={select!r}: one of {SELECTIONS}")
+    check_select(select)
     params = single_boat()
     qmodel, network = single_boat_network(params)
     every = {} if eval_every is None else {"eval_every": eval_every}
@@ -210,11 +223,7 @@ def single(
     result = run_sweep(trainer, run_seeds, hparams, settings, out, "fisheries_single")
     wall = time.perf_counter() - t0
     optimum = local_optimum()
-    scores = result.final("eval_score")
-    flat, selected = None, None
-    if select == "best":
-        flat, selected = best_snapshots(result)
-        scores = rescore(trainer, params, flat)
+    flat, selected, scores = chosen_scores(result, trainer, params, select)
     by_lr = {}
     for lr in lrs:
         rows = [i for i, s in enumerate(settings) if s["lr"] == lr]
@@ -238,7 +247,7 @@ def single(
         out,
         "fisheries_single",
         network,
-        env_note if selected is None else [{**env_note, "selected": s} for s in selected],
+        with_selected(env_note, selected, len(settings)),
         flat_params=flat,
     )
     payload = {

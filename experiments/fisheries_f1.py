@@ -45,14 +45,8 @@ from dcjax.networks import per_agent_qmodel, zero_params  # noqa: E402
 from envs_jax.fisheries import Fisheries, multi_boat, single_boat  # noqa: E402
 from envs_jax.wrappers import GlobalReward  # noqa: E402
 from experiments.common import machine, mean_stderr, write_json  # noqa: E402
-from experiments.fisheries import rescore  # noqa: E402
-from experiments.training import (  # noqa: E402
-    SELECTIONS,
-    chosen,
-    run_sweep,
-    save_policies,
-    with_selected,
-)
+from experiments.fisheries import chosen_scores  # noqa: E402
+from experiments.training import check_select, run_sweep, save_policies, with_selected  # noqa: E402
 
 PAPER = {
     "random": 0.84,
@@ -146,19 +140,6 @@ def config_for(preset: dict, samples: int, num_envs: int) -> dqn.DQNConfig:
     )
 
 
-def chosen_scores(result, trainer, params, select: str, hparams=None):
-    """Each run's chosen network (``select``): its flat parameters and where it was taken
-    (None, None for the last ones), and its score: the final in-program evaluation for the
-    last network, 100 new episodes for a best snapshot (``experiments.fisheries.rescore``)."""
-    flat, selected = chosen(result, select)
-    if selected is None:
-        return None, None, result.final("eval_score")
-    runs = len(selected)
-    q = None if hparams is None else hparams.q
-    hypers = None if q is None else [jax.tree.map(lambda x, i=i: x[i], q) for i in range(runs)]
-    return flat, selected, rescore(trainer, params, flat, hypers)
-
-
 def single_networks(preset: dict, num_envs: int, seeds: list[int], out: Path, name: str):
     """Train (or resume) the single-boat network of every seed on the local problem; save
     the chosen ones (``preset["select"]``, else the last). Returns (Q-model, their scores on
@@ -220,8 +201,7 @@ def figure(
     preset_name = preset_name or ("quick" if quick else "full")
     if preset_name not in PRESETS:
         raise ValueError(f"unknown preset {preset_name!r}: one of {sorted(PRESETS)}")
-    if select not in SELECTIONS:
-        raise ValueError(f"invalid select={select!r}: one of {SELECTIONS}")
+    check_select(select)
     preset = {**PRESETS[preset_name], "select": select}
     if seeds is not None:
         preset["seeds"] = seeds
@@ -449,8 +429,7 @@ def select_regularization(
         raise ValueError(f"unknown preset {preset_name!r}: one of {sorted(PRESETS)}")
     if not lambdas or min(lambdas) < 0:
         raise ValueError(f"lambdas must be a non-empty list of values >= 0, got {lambdas}")
-    if select not in SELECTIONS:
-        raise ValueError(f"invalid select={select!r}: one of {SELECTIONS}")
+    check_select(select)
     preset = {**PRESETS[preset_name], "select": select}
     num_envs = preset.get("num_envs", NUM_ENVS)
     seeds = list(seeds)

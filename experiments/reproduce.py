@@ -29,7 +29,7 @@ import jax
 from experiments import budget, crosswalk_curves, crosswalk_pareto, fisheries_f1, policy_slices
 from experiments import crosswalk_methods as cm
 from experiments.common import machine, out_dir, positive_int, use_all_cores, write_json
-from experiments.training import SELECT_HELP, SELECTIONS
+from experiments.training import SELECT_HELP, SELECTIONS, check_select
 
 STAGES = ("f1", "f2", "f3", "f4", "f5")
 PRESETS = ("full", "quick", "tiny")
@@ -65,8 +65,7 @@ def run(
     kept, saved and scored (``experiments.training.SELECTIONS``)."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}: one of {PRESETS}")
-    if select not in SELECTIONS:
-        raise ValueError(f"invalid select={select!r}: one of {SELECTIONS}")
+    check_select(select)
     out.mkdir(parents=True, exist_ok=True)
     if compile_cache:
         enable_compile_cache(out / "jax_cache" if compile_cache is True else Path(compile_cache))

@@ -125,12 +125,25 @@ def best_snapshots(result: sweep.SweepResult) -> tuple[np.ndarray, list[dict]]:
     return np.asarray(best.params), selected
 
 
+def check_select(select: str) -> None:
+    """A ValueError unless ``select`` is one of ``SELECTIONS`` (before anything compiles)."""
+    if select not in SELECTIONS:
+        raise ValueError(f"invalid select={select!r}: one of {SELECTIONS}")
+
+
 def chosen(result: sweep.SweepResult, select: str) -> tuple[np.ndarray | None, list | None]:
     """The networks ``select`` picks (``SELECTIONS``): ``(None, None)`` for the last ones (the
     final parameters), else :func:`best_snapshots`."""
-    if select not in SELECTIONS:
-        raise ValueError(f"invalid select={select!r}: one of {SELECTIONS}")
+    check_select(select)
     return (None, None) if select == "final" else best_snapshots(result)
+
+
+def run_hypers(hparams: HParams | None, runs: int) -> list | None:
+    """Each run's ``HParams.q`` of stacked HParams (a correction's frozen network and weights),
+    or None where the Q-model takes none."""
+    if hparams is None or hparams.q is None:
+        return None
+    return [jax.tree.map(lambda x, i=i: x[i], hparams.q) for i in range(runs)]
 
 
 def with_selected(extra: dict | list[dict] | None, selected: list | None, runs: int):
