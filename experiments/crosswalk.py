@@ -54,6 +54,7 @@ from experiments.training import (
     SELECTIONS,
     check_select,
     chosen,
+    greedy_evaluator,
     run_hypers,
     run_sweep,
     save_policies,
@@ -286,8 +287,7 @@ def rescore(
     """Greedy crossing metrics of each row of ``flat`` (runs, P) on ``episodes`` episodes of
     ``params`` from ``jax.random.key(seed)``: the episodes of ``evaluate --checkpoint``.
     ``hypers``: each run's ``HParams.q`` (a correction's weight and frozen network), if any."""
-    act = lambda key, obs, theta: trainer.greedy(theta[0], obs, theta[1])
-    run = make_evaluator(history_env(), params, act, episodes, params.max_steps)
+    run = greedy_evaluator(trainer, history_env, params, episodes, params.max_steps)
     hypers = hypers or [None] * len(flat)
     return [
         crossing_metrics(run(jax.random.key(seed), (jnp.asarray(row), q)), params)

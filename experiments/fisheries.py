@@ -54,6 +54,7 @@ from experiments.training import (
     SELECTIONS,
     check_select,
     chosen,
+    greedy_evaluator,
     run_hypers,
     run_sweep,
     save_policies,
@@ -176,8 +177,7 @@ def rescore(trainer: dqn.Trainer, params, flat: np.ndarray, hypers: list | None 
     episodes of ``params`` from ``jax.random.key(0)``, new episodes for a chosen snapshot.
     ``hypers``: each run's ``HParams.q`` (a correction's frozen prior and lambda), if any."""
     config = trainer.config
-    act = lambda key, obs, theta: trainer.greedy(theta[0], obs, theta[1])
-    run = make_evaluator(Fisheries(), params, act, config.eval_episodes, config.eval_max_steps)
+    run = greedy_evaluator(trainer, Fisheries, params, config.eval_episodes, config.eval_max_steps)
     hypers = hypers or [None] * len(flat)
     rows = zip(flat, hypers, strict=True)
     return np.array([run(jax.random.key(0), (jax.numpy.asarray(r), q)).mean for r, q in rows])

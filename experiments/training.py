@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from pathlib import Path
 
@@ -11,6 +12,7 @@ import numpy as np
 
 from dcjax import checkpoint, sweep
 from dcjax.dqn import HParams, Trainer
+from dcjax.evaluate import make_evaluator
 
 # Which network of a run a command saves and scores. "best", the default of every training
 # command, is what the paper's released code did: its crosswalk training script (with
@@ -144,6 +146,17 @@ def run_hypers(hparams: HParams | None, runs: int) -> list | None:
     if hparams is None or hparams.q is None:
         return None
     return [jax.tree.map(lambda x, i=i: x[i], hparams.q) for i in range(runs)]
+
+
+@functools.lru_cache(maxsize=8)
+def greedy_evaluator(trainer: Trainer, make_env, params, episodes: int, max_steps: int):
+    """``run(key, (flat, hyper)) -> EvalResult``: the greedy policy of ``trainer``'s Q-model
+    (flat parameters, its ``HParams.q``) on ``episodes`` episodes of ``make_env()`` with
+    ``params``. Built once per set of arguments, so that the runs of one trainer scored in
+    turns share one compiled evaluation: F1's four corrections and F5's budgets of a method
+    compiled one each before (measured: 8-9 s each for the 10-boat fisheries, cold)."""
+    act = lambda key, obs, theta: trainer.greedy(theta[0], obs, theta[1])
+    return make_evaluator(make_env(), params, act, episodes, max_steps)
 
 
 def with_selected(extra: dict | list[dict] | None, selected: list | None, runs: int):
