@@ -103,10 +103,12 @@ F1_FILES = ("fisheries.json", "fisheries.png", "reproduce.json")
 def reproduced(tmp_path_factory):
     """Run A is killed once F1 has finished and F2 is under way, then started again. Run B
     starts from a copy of A's finished F1 (its results, networks and stage log, nothing of F2)
-    and is never interrupted: so A resumed mid-F2 must give B's report. B runs before A's
-    restart, not beside it: the runs share one compile cache, so A's restart finds F2's and
-    F5's programs compiled (side by side, both compiled them: the fixture took 244 s alone and
-    318 s in the suite, against 223 s and 296 s one after the other, the same day)."""
+    and is never interrupted: so A resumed mid-F2 must give B's report. F5 does not depend on
+    F2 and A ran it whole after its restart: B gets a copy of it (a rerun skips finished
+    work), instead of training it a second time. B runs after A's restart, not beside it: the
+    runs share one compile cache, so B finds F2's programs compiled (side by side, both
+    compiled them: the fixture took 244 s alone and 318 s in the suite, against 223 s and 296
+    s one after the other, the same day)."""
     cache = tmp_path_factory.mktemp("cache")
     a, b = tmp_path_factory.mktemp("interrupted"), tmp_path_factory.mktemp("uninterrupted")
     args = lambda out: [*TINY, "--out", str(out), "--compile-cache", str(cache)]
@@ -140,8 +142,11 @@ def reproduced(tmp_path_factory):
         shutil.copy2(path, b / "checkpoints" / path.name)
     stages = json.loads((b / "reproduce.json").read_text())["stages"]
     assert stages["f1"]["done"] and not stages.get("f2", {}).get("done", False)
-    for out in (b, a):
-        assert start(out).wait(timeout=900) == 0, tail()
+    assert start(a).wait(timeout=900) == 0, tail()
+    shutil.copy2(a / "budget.json", b / "budget.json")
+    for path in (a / "checkpoints").glob("budget_*"):
+        shutil.copy2(path, b / "checkpoints" / path.name)
+    assert start(b).wait(timeout=900) == 0, tail()
     for log in logs:
         log.close()
     return a, b, killed
