@@ -4,6 +4,7 @@ preset killed mid-way and resumed gives the report of an uninterrupted run."""
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -94,6 +95,13 @@ def test_slice_history_is_the_constant_speed_drive_seen_through_the_occlusion():
 # The whole pipeline (tiny preset)
 
 TINY = [sys.executable, "-m", "experiments.reproduce", "--preset", "tiny"]
+# The pipeline's runs compile with XLA's backend at optimisation level 0. What these tests
+# check is the pipeline (resuming, the files, the report, reloading), not its numbers, which
+# at the tiny budgets mean nothing; both runs use the same setting, so their equality is as
+# strict. Compiling is most of a tiny run: the fixture's runs took 325 s of CPU at level 0,
+# against 488 s before and 444 s after with the default level (a script of the fixture's
+# steps, alone, the same hour).
+FAST_COMPILE = "--xla_backend_optimization_level=0"
 
 
 F1_FILES = ("fisheries.json", "fisheries.png", "reproduce.json")
@@ -114,9 +122,14 @@ def reproduced(tmp_path_factory):
     args = lambda out: [*TINY, "--out", str(out), "--compile-cache", str(cache)]
     logs = []
 
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "--xla_backend_optimization_level" not in flags:  # a level set by the user stays
+        flags = f"{flags} {FAST_COMPILE}".strip()
+    env = {**os.environ, "XLA_FLAGS": flags}
+
     def start(out):  # progress bars go to a file: a full pipe would stall the run
         logs.append(open(out / f"log{len(logs)}.txt", "w"))  # noqa: SIM115
-        return subprocess.Popen(args(out), stdout=subprocess.DEVNULL, stderr=logs[-1])
+        return subprocess.Popen(args(out), stdout=subprocess.DEVNULL, stderr=logs[-1], env=env)
 
     def tail():  # of the log of the run started last
         return Path(logs[-1].name).read_text()[-3000:]
