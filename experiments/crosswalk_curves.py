@@ -54,7 +54,8 @@ def run(out: Path) -> dict:
             "safe": safe,
             "exploration_fraction": best["exploration_fraction"],
             "eps_end": best["eps_end"],
-            "final_time_to_cross": best["time_to_cross"],
+            # Of the network its run kept (pareto.json's): the last one only with --select final.
+            "time_to_cross": best["time_to_cross"],
             **curve,
             "settles_below_1pct_at": settles_at(curve["samples"], curve["crash"]),
         }
