@@ -175,3 +175,27 @@ def test_regularization_choice_refuses_bad_arguments_before_training(tmp_path):
     with pytest.raises(ValueError, match="preset"):
         fisheries_f1.select_regularization(tmp_path, "huge")
     assert not list(tmp_path.iterdir())
+
+
+def test_runs_of_one_trainer_are_rescored_by_one_evaluator():
+    """F1's corrections (one trainer) are scored in turns by one evaluator, so its program
+    compiles once for all of them; its scores are a fresh evaluator's."""
+    from jax.flatten_util import ravel_pytree
+
+    from dcjax import dqn
+    from envs_jax.fisheries import Fisheries, single_boat
+    from experiments.training import greedy_evaluator
+
+    params = single_boat()
+    qmodel, _ = fi_exp.single_boat_network(params)
+    config = dqn.fisheries_config(2000, num_envs=4, eval_every=2000, eval_episodes=8)
+    trainer = dqn.make_train(config, Fisheries(), qmodel, params)
+    a = greedy_evaluator(trainer, Fisheries, params, 8, 20)
+    assert greedy_evaluator(trainer, Fisheries, params, 8, 20) is a
+    assert greedy_evaluator(trainer, Fisheries, params, 9, 20) is not a
+    flat = np.stack([ravel_pytree(qmodel.init(jax.random.key(k)))[0] for k in (1, 2)])
+    first = fi_exp.rescore(trainer, params, flat)
+    again = fi_exp.rescore(trainer, params, flat)
+    np.testing.assert_array_equal(first, again)
+    greedy_evaluator.cache_clear()  # a fresh one compiles anew and gives the same scores
+    np.testing.assert_array_equal(fi_exp.rescore(trainer, params, flat), first)
