@@ -54,7 +54,7 @@ from experiments.training import (
     SELECTIONS,
     check_select,
     chosen,
-    greedy_evaluator,
+    rescore_rows,
     run_hypers,
     run_sweep,
     save_policies,
@@ -287,12 +287,10 @@ def rescore(
     """Greedy crossing metrics of each row of ``flat`` (runs, P) on ``episodes`` episodes of
     ``params`` from ``jax.random.key(seed)``: the episodes of ``evaluate --checkpoint``.
     ``hypers``: each run's ``HParams.q`` (a correction's weight and frozen network), if any."""
-    run = greedy_evaluator(trainer, history_env, params, episodes, params.max_steps)
-    hypers = hypers or [None] * len(flat)
-    return [
-        crossing_metrics(run(jax.random.key(seed), (jnp.asarray(row), q)), params)
-        for row, q in zip(flat, hypers, strict=True)
-    ]
+    results = rescore_rows(
+        trainer, history_env, params, episodes, params.max_steps, flat, hypers, seed
+    )
+    return [crossing_metrics(r, params) for r in results]
 
 
 def chosen_metrics(

@@ -54,7 +54,7 @@ from experiments.training import (
     SELECTIONS,
     check_select,
     chosen,
-    greedy_evaluator,
+    rescore_rows,
     run_hypers,
     run_sweep,
     save_policies,
@@ -177,10 +177,10 @@ def rescore(trainer: dqn.Trainer, params, flat: np.ndarray, hypers: list | None 
     episodes of ``params`` from ``jax.random.key(0)``, new episodes for a chosen snapshot.
     ``hypers``: each run's ``HParams.q`` (a correction's frozen prior and lambda), if any."""
     config = trainer.config
-    run = greedy_evaluator(trainer, Fisheries, params, config.eval_episodes, config.eval_max_steps)
-    hypers = hypers or [None] * len(flat)
-    rows = zip(flat, hypers, strict=True)
-    return np.array([run(jax.random.key(0), (jax.numpy.asarray(r), q)).mean for r, q in rows])
+    results = rescore_rows(
+        trainer, Fisheries, params, config.eval_episodes, config.eval_max_steps, flat, hypers
+    )
+    return np.array([r.mean for r in results])
 
 
 def chosen_scores(result, trainer: dqn.Trainer, params, select: str, hparams=None):

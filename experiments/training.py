@@ -159,6 +159,25 @@ def greedy_evaluator(trainer: Trainer, make_env, params, episodes: int, max_step
     return make_evaluator(make_env(), params, act, episodes, max_steps)
 
 
+def rescore_rows(
+    trainer: Trainer,
+    make_env,
+    params,
+    episodes: int,
+    max_steps: int,
+    flat: np.ndarray,
+    hypers: list | None = None,
+    seed: int = 0,
+) -> list:
+    """The ``EvalResult`` of each row of ``flat`` (runs, P), greedy, on the same ``episodes``
+    episodes from ``jax.random.key(seed)`` (:func:`greedy_evaluator`). ``hypers``: each run's
+    ``HParams.q`` (a correction's frozen network and weights), if any."""
+    run = greedy_evaluator(trainer, make_env, params, episodes, max_steps)
+    hypers = hypers or [None] * len(flat)
+    key = jax.random.key(seed)
+    return [run(key, (jax.numpy.asarray(r), q)) for r, q in zip(flat, hypers, strict=True)]
+
+
 def with_selected(extra: dict | list[dict] | None, selected: list | None, runs: int):
     """``save_policies``' ``extra`` with each run's ``selected`` snapshot record added."""
     if selected is None:
