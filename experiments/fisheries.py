@@ -54,6 +54,7 @@ from experiments.training import (
     SELECTIONS,
     check_select,
     chosen,
+    discard_state,
     rescore_rows,
     run_hypers,
     run_sweep,
@@ -280,6 +281,7 @@ def single(
         },
     }
     write_json(out / "single.json", payload)
+    discard_state(out, "fisheries_single")
     return payload
 
 

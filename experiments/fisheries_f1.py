@@ -46,7 +46,13 @@ from envs_jax.fisheries import Fisheries, multi_boat, single_boat  # noqa: E402
 from envs_jax.wrappers import GlobalReward  # noqa: E402
 from experiments.common import machine, mean_stderr, write_json  # noqa: E402
 from experiments.fisheries import chosen_scores  # noqa: E402
-from experiments.training import check_select, run_sweep, save_policies, with_selected  # noqa: E402
+from experiments.training import (  # noqa: E402
+    check_select,
+    discard_state,
+    run_sweep,
+    save_policies,
+    with_selected,
+)
 
 PAPER = {
     "random": 0.84,
@@ -158,6 +164,7 @@ def single_networks(preset: dict, num_envs: int, seeds: list[int], out: Path, na
     flat, selected, scores = chosen_scores(res, trainer, local, preset.get("select", "final"))
     extra = with_selected(None, selected, len(seeds))
     save_policies(res, trainer, settings, out, name, network, extra, flat_params=flat)
+    discard_state(out, name)
     flat = np.asarray(res.state.params if flat is None else flat)
     params = [trainer.unravel(jnp.asarray(f)) for f in flat]
     return single_q, scores, params, wall
@@ -355,6 +362,7 @@ def figure(
             results[method]["curve_mean"] = np.mean(part.metrics["eval_score"], axis=0).tolist()
             results[method]["curve_samples"] = part.metrics["samples"][0].tolist()
         save(refs)
+        discard_state(out, f"f1_{pending[0][0]}")
 
     # -- baselines, the single-boat network, then max-sum: every baseline and max-sum policy
     # in one evaluator (one program): theta = (0, (share index or -1, -)) or (1, (-, network))

@@ -44,26 +44,44 @@ def run_sweep(
     num_chunks: int | None = None,
 ) -> sweep.SweepResult:
     """Train all runs; metrics stream to ``out/<name>_metrics.csv``; the whole training
-    state is checkpointed to ``out/<name>_state.npz`` (removed at the end) every
-    ``checkpoint_every`` chunks, by default about once a minute (:func:`dcjax.sweep.run`), so
-    an interrupted command resumes where it stopped."""
-    state_path = out / f"{name}_state.npz" if resume_state else None
+    state is checkpointed to ``out/<name>_state.npz`` every ``checkpoint_every`` chunks, by
+    default about once a minute (:func:`dcjax.sweep.run`), so an interrupted command resumes
+    where it stopped.
+
+    The state file outlives the training: the caller removes it with :func:`discard_state`
+    once the sweep's results are on disk. A command killed while it scores or saves the
+    trained runs then resumes from the last checkpoint, instead of training the whole sweep
+    again (the scoring takes seconds to minutes: a new evaluation program, 1000 episodes per
+    run for the crosswalk)."""
+    path = state_path(out, name) if resume_state else None
     result = sweep.run(
         trainer,
         sweep.run_keys(seeds),
         hparams,
         settings=settings,
         csv_path=out / f"{name}_metrics.csv",
-        checkpoint_path=state_path,
+        checkpoint_path=path,
         checkpoint_every=checkpoint_every,
-        save_last=False,  # the policies are saved below; the state would only be deleted
+        # Not after the last chunk: it would only be deleted once the caller has saved the
+        # policies; a resume from the last periodic save repeats about a minute of training.
+        save_last=False,
         desc=name,
         mode=mode,
         num_chunks=num_chunks,
     )
-    if state_path is not None and state_path.exists():
-        state_path.unlink()  # the finished policies are saved separately, much smaller
     return result
+
+
+def state_path(out: Path, name: str) -> Path:
+    """Where :func:`run_sweep` checkpoints the training state of sweep ``name``."""
+    return out / f"{name}_state.npz"
+
+
+def discard_state(out: Path, name: str) -> None:
+    """Remove sweep ``name``'s training state (:func:`run_sweep`), once its results are
+    written: the saved policies are much smaller (a crosswalk DQN run's state holds a 286 MB
+    replay buffer)."""
+    state_path(out, name).unlink(missing_ok=True)
 
 
 def save_policies(

@@ -199,3 +199,33 @@ def test_runs_of_one_trainer_are_rescored_by_one_evaluator():
     np.testing.assert_array_equal(first, again)
     greedy_evaluator.cache_clear()  # a fresh one compiles anew and gives the same scores
     np.testing.assert_array_equal(fi_exp.rescore(trainer, params, flat), first)
+
+
+def test_a_sweeps_state_stays_until_its_results_are_recorded(tmp_path):
+    """The commands remove a sweep's training state only once its results are written: one
+    killed while it scores or saves the trained runs resumes from the last checkpoint
+    instead of training the whole sweep again."""
+    from dcjax import dqn, sweep
+    from envs_jax.fisheries import Fisheries, single_boat
+    from experiments import training
+
+    params = single_boat()
+    qmodel, _ = fi_exp.single_boat_network(params)
+    config = dqn.fisheries_config(
+        1200, num_envs=4, eval_every=400, eval_episodes=4, buffer_size=2000, train_start=400
+    )
+    trainer = dqn.make_train(config, Fisheries(), qmodel, params)
+    args = (trainer, [0], sweep.stack([dqn.FISHERIES_HPARAMS]), [{"seed": 0}], tmp_path, "s")
+    done = training.run_sweep(*args, checkpoint_every=1)
+    path = training.state_path(tmp_path, "s")
+    assert path.exists()  # the caller has recorded nothing yet
+    again = training.run_sweep(*args, checkpoint_every=1)  # started again
+    # From the last save (after chunk 2 of 3: the state after the last one would only be
+    # deleted), not from the start; to the same result.
+    assert again.resumed_from_chunk == 2
+    np.testing.assert_array_equal(np.asarray(again.state.params), np.asarray(done.state.params))
+    for k in done.metrics:
+        np.testing.assert_array_equal(again.metrics[k], done.metrics[k])
+    training.discard_state(tmp_path, "s")
+    assert not path.exists()
+    training.discard_state(tmp_path, "s")  # nothing left to remove: no error
