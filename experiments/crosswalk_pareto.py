@@ -69,12 +69,14 @@ PRESETS = {
         "episodes": 1000,
         "learner": {},
     },
-    # For tests only: a few thousand samples, a small replay buffer.
+    # For tests only: a few thousand samples, a small replay buffer. The budgets are those of
+    # F5's tiny trainers (budget.PRESETS: the longest budget, and its correction), so that F5
+    # finds their programs in the pipeline's compile cache (F5 alone 29.0 s -> 22.5 s, level 0).
     "tiny": {
         "configs": 2,
-        "dqn": 4_000,
-        "single": 4_000,
-        "correction": 4_000,
+        "dqn": 6_000,
+        "single": 6_000,
+        "correction": 2_000,
         "eval_every": 2_000,
         "episodes": 50,
         "learner": {"train_start": 500, "buffer_size": 8_000, "target_update": 1_000},
