@@ -134,6 +134,12 @@ def reproduced(tmp_path_factory):
     def tail():  # of the log of the run started last
         return Path(logs[-1].name).read_text()[-3000:]
 
+    def copy_stage(files, networks):  # a finished stage of A into B: results and networks
+        for name in files:
+            shutil.copy2(a / name, b / name)
+        for path in (a / "checkpoints").glob(networks):
+            shutil.copy2(path, b / "checkpoints" / path.name)
+
     proc_a = start(a)
     deadline = time.monotonic() + 900
     while not (a / "pareto.json").exists():  # written after F2's first finished sweep
@@ -148,17 +154,12 @@ def reproduced(tmp_path_factory):
         "single_mtime": (a / "checkpoints" / "pareto_single_c0.npz").stat().st_mtime_ns,
         "report_existed": (a / "report.md").exists(),
     }
-    for name in F1_FILES:
-        shutil.copy2(a / name, b / name)
     (b / "checkpoints").mkdir()
-    for path in (a / "checkpoints").glob("f1_*"):
-        shutil.copy2(path, b / "checkpoints" / path.name)
+    copy_stage(F1_FILES, "f1_*")
     stages = json.loads((b / "reproduce.json").read_text())["stages"]
     assert stages["f1"]["done"] and not stages.get("f2", {}).get("done", False)
     assert start(a).wait(timeout=900) == 0, tail()
-    shutil.copy2(a / "budget.json", b / "budget.json")
-    for path in (a / "checkpoints").glob("budget_*"):
-        shutil.copy2(path, b / "checkpoints" / path.name)
+    copy_stage(("budget.json",), "budget_*")
     assert start(b).wait(timeout=900) == 0, tail()
     for log in logs:
         log.close()
