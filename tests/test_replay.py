@@ -6,6 +6,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from dcjax import replay
 
@@ -112,3 +114,58 @@ def test_sums_stay_exact_after_many_updates():
     np.testing.assert_allclose(
         float(jnp.sum(buf.group_sums)), leaves.astype(np.float64).sum(), rtol=1e-6
     )
+
+
+CAPACITY = 2100  # 66 rows of 32 leaves in 3 groups: draws cross row and group boundaries
+
+
+@jax.jit
+def _draws(priorities, size, key):
+    """Sample 32 from a buffer of CAPACITY holding ``size`` transitions with ``priorities``
+    (zero past ``size``)."""
+    buf = replay.init(EXAMPLE, CAPACITY)
+    buf = buf.replace(size=size)
+    index = jnp.arange(CAPACITY)
+    buf = replay._set_leaves(buf, index, jnp.where(index < size, priorities, 0.0))
+    index, _, weights = replay.sample_prioritized(buf, key, 32, 0.4)
+    return index, weights, buf.leaves.reshape(-1)[index]
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    size=st.integers(1, CAPACITY),
+    log_range=st.floats(0.0, 12.0),
+    zero_share=st.sampled_from([0.0, 0.5, 0.99]),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_every_draw_is_a_stored_transition_of_positive_priority(size, log_range, zero_share, seed):
+    """Whatever the priorities (spanning up to 12 decades, many of them 0, as with per_eps = 0
+    and exact TD errors), float32 rounding in the stratified descent never lands a draw on an
+    empty slot, a zero-priority transition or the padding; the weights stay in (0, 1]."""
+    rng = np.random.default_rng(seed)
+    p = 10.0 ** rng.uniform(-log_range / 2, log_range / 2, CAPACITY)
+    p[rng.random(CAPACITY) < zero_share] = 0.0
+    p[rng.integers(size)] = 1.0  # at least one stored transition can be drawn
+    index, weights, drawn = _draws(
+        jnp.asarray(p, jnp.float32), jnp.int32(size), jax.random.key(seed)
+    )
+    index, weights, drawn = np.asarray(index), np.asarray(weights), np.asarray(drawn)
+    assert (index < size).all(), (index, size)
+    assert (drawn > 0).all()
+    assert np.isfinite(weights).all() and (weights > 0).all() and (weights <= 1).all()
+
+
+def test_a_draw_rounding_pushes_past_the_last_child_lands_on_the_last_non_empty_one():
+    # A level's draw u can exceed its children's cumulative sum by rounding (the sums above
+    # and the prefix sums here add in different orders): it must stay on a child that holds
+    # priority, here child 3 (children 4-31 are empty).
+    values = np.zeros(32, np.float32)
+    values[[0, 2, 3]] = 0.3, 0.7, 0.2
+    end = np.float32(values.sum())
+    for u in (end, np.nextafter(end, np.float32(np.inf)), np.float32(end * 1.01)):
+        child, _ = replay._descend(jnp.asarray(values[None]), jnp.asarray([u]))
+        assert int(child[0]) == 3, u
+        child, _ = replay._descend_top(jnp.asarray(values), jnp.asarray([u]))
+        assert int(child[0]) == 3, u
+    child, rest = replay._descend(jnp.asarray(values[None]), jnp.asarray([np.float32(0.35)]))
+    assert int(child[0]) == 2 and float(rest[0]) == pytest.approx(0.05, abs=1e-6)
