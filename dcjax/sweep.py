@@ -122,6 +122,86 @@ def padded_runs(num_runs: int) -> int:
     return -(-num_runs // devices) * devices
 
 
+def _cgroup_room(proc: Path, cgroup_root: Path) -> int | None:
+    """Bytes the memory cgroup of this process (a container's limit) still allows, the
+    smallest over the limits that can be read (cgroup v2 and v1); None where none is set."""
+    rooms = []
+    try:
+        lines = (proc / "self" / "cgroup").read_text().splitlines()
+    except OSError:
+        lines = []
+    candidates = [("memory.max", "memory.current", cgroup_root)]
+    candidates += [("memory.limit_in_bytes", "memory.usage_in_bytes", cgroup_root / "memory")]
+    for line in lines:
+        parts = line.split(":", 2)
+        if len(parts) != 3:
+            continue
+        _, controllers, path = parts
+        if controllers == "":  # v2: one hierarchy
+            candidates.append(("memory.max", "memory.current", cgroup_root / path.lstrip("/")))
+        elif "memory" in controllers.split(","):
+            base = cgroup_root / "memory" / path.lstrip("/")
+            candidates.append(("memory.limit_in_bytes", "memory.usage_in_bytes", base))
+    for limit_name, usage_name, base in candidates:
+        try:
+            limit = (base / limit_name).read_text().strip()
+            if limit == "max":
+                continue
+            rooms.append(int(limit) - int((base / usage_name).read_text()))
+        except (OSError, ValueError):
+            continue
+    return min(rooms) if rooms else None
+
+
+def available_memory(proc: Path = Path("/proc"), cgroup_root: Path = Path("/sys/fs/cgroup")):
+    """Bytes of memory this process can still allocate on Linux: the kernel's estimate
+    (``MemAvailable``), capped by a container's cgroup limit; None where neither is known."""
+    room = None
+    try:
+        for line in (proc / "meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                room = int(line.split()[1]) * 1024
+    except (OSError, ValueError):
+        pass
+    limit = _cgroup_room(proc, cgroup_root)
+    if limit is not None:
+        room = limit if room is None else min(room, limit)
+    return room
+
+
+def _gb(n: float) -> str:
+    return f"{n / 1e9:.2f} GB" if n >= 1e9 else f"{n / 1e6:.1f} MB"
+
+
+def check_memory(per_run: Any, executed_runs: int) -> None:
+    """A MemoryError, before anything compiles, where the training state of a sweep on the
+    CPU cannot fit in the memory left: Linux would otherwise kill the process part-way, with
+    no message, once the replay buffers are filled in. ``per_run``: one run's state (arrays or
+    shapes); ``executed_runs``: how many the sweep holds at once (padding included).
+
+    Only the state is counted: checkpoints copy it to the host as well, so a sweep that
+    checkpoints may still need up to about twice as much. ``DCJAX_MEMORY_CHECK=0`` skips the
+    check (e.g. with swap space, which the estimate leaves out)."""
+    if os.environ.get("DCJAX_MEMORY_CHECK") == "0":
+        return
+    if jax.local_devices()[0].platform != "cpu":
+        return  # on accelerators XLA's own out-of-memory error names the sizes
+    room = available_memory()
+    if room is None:
+        return
+    one = sum(
+        int(np.prod(x.shape)) * getattr(x.dtype, "itemsize", 8) for x in jax.tree.leaves(per_run)
+    )
+    need = one * executed_runs
+    if need > room:
+        raise MemoryError(
+            f"the training state of {executed_runs} runs needs {_gb(need)} ({_gb(one)} per run, "
+            f"its replay buffer included) and {_gb(room)} of memory is available: train "
+            "fewer runs at a time, or with a smaller buffer_size (DCJAX_MEMORY_CHECK=0 to try "
+            "anyway, e.g. with swap space)"
+        )
+
+
 def _pad(tree, num_runs: int, padded: int):
     """Repeat the last run up to ``padded`` runs (the copies' results are dropped)."""
     if padded == num_runs:
@@ -538,6 +618,13 @@ class Executor:
         one = jax.eval_shape(self._init, keys[0], hparams[0])
         return jax.tree.map(lambda x: jax.ShapeDtypeStruct((self.num_runs, *x.shape), x.dtype), one)
 
+    def check_memory(self, keys, hparams):
+        """:func:`check_memory` for these (spread) arguments; returns :meth:`template`."""
+        template = self.template(keys, hparams)
+        one = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), template)
+        check_memory(one, self.padded)
+        return template
+
     def compile(self, keys, hparams) -> None:
         """Compile ``init`` and ``chunk`` for these (spread) arguments' shapes."""
         shard = None  # where init puts the state: split over the runs axis, or on a device
@@ -603,7 +690,9 @@ def train(
 ) -> tuple[Any, dict]:
     """The whole sweep, each run one jitted program (no progress, no checkpoints)."""
     ex = Executor(trainer, _num_runs(keys, hparams), mode)
-    state, metrics = ex.train(ex.spread(keys), ex.spread(hparams))
+    keys, hparams = ex.spread(keys), ex.spread(hparams)
+    ex.check_memory(keys, hparams)
+    state, metrics = ex.train(keys, hparams)
     return state, {k: np.asarray(v) for k, v in metrics.items()}
 
 
@@ -718,6 +807,7 @@ def run(
     # The chunk program donates the state: XLA updates the replay buffers in place.
     ex = Executor(trainer, num_runs, mode)
     keys, hparams = ex.spread(keys), ex.spread(hparams)
+    template = ex.check_memory(keys, hparams)
     total = trainer.config.num_chunks if num_chunks is None else num_chunks
     if not isinstance(total, int) or total < 1:
         raise ValueError(f"invalid num_chunks={num_chunks!r}: needs an int >= 1")
@@ -728,7 +818,7 @@ def run(
     if checkpoint_path is not None and Path(checkpoint_path).exists():
         # Checkpoints hold the real runs only, so a sweep resumes on any number of devices.
         try:
-            state, meta = checkpoint.restore(checkpoint_path, ex.template(keys, hparams))
+            state, meta = checkpoint.restore(checkpoint_path, template)
         except ValueError as err:
             raise ValueError(
                 f"{err}. It is the state of an interrupted run with other settings (another "

@@ -138,6 +138,58 @@ def test_sweep_arguments_are_checked():
         sweep.grid(dqn.HParams(), 0)
 
 
+def test_a_sweep_too_large_for_the_memory_left_is_refused_before_compiling(monkeypatch):
+    trainer = _small_trainer(total=4000, chunk=2000)
+    keys, hp = sweep.run_keys([0, 1, 2]), sweep.stack([dqn.HParams(lr=1e-3)] * 3)
+    one = jax.eval_shape(trainer.init, keys[0], jax.tree.map(lambda x: x[0], hp))
+    per_run = sum(np.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(one))
+    assert per_run > 50_000  # mostly its replay buffer
+    monkeypatch.setattr(sweep.Executor, "init", lambda *a: pytest.fail("started training"))
+    monkeypatch.setattr(sweep.Executor, "train", lambda *a: pytest.fail("started training"))
+    monkeypatch.setattr(sweep, "available_memory", lambda: 2 * per_run)
+    monkeypatch.delenv("DCJAX_MEMORY_CHECK", raising=False)
+    for mode, runs in (("map", 3), ("vmap", sweep.padded_runs(3))):
+        with pytest.raises(MemoryError, match=f"state of {runs} runs needs .* MB per run"):
+            sweep.run(trainer, keys, hp, progress=False, mode=mode)
+        with pytest.raises(MemoryError, match="fewer runs at a time"):
+            sweep.train(trainer, keys, hp, mode=mode)
+    monkeypatch.setenv("DCJAX_MEMORY_CHECK", "0")  # the user's choice: no check
+    sweep.check_memory(one, 10**6)
+    monkeypatch.delenv("DCJAX_MEMORY_CHECK")
+    with pytest.raises(MemoryError, match="DCJAX_MEMORY_CHECK=0"):
+        sweep.check_memory(one, 10**6)
+    monkeypatch.setattr(sweep, "available_memory", lambda: None)  # not Linux: no check
+    sweep.check_memory(one, 10**6)
+
+
+def test_the_memory_left_is_the_kernels_estimate_capped_by_the_containers_limit(tmp_path):
+    proc, cgroup = tmp_path / "proc", tmp_path / "cgroup"
+    (proc / "self").mkdir(parents=True)
+    (proc / "meminfo").write_text("MemTotal: 16000000 kB\nMemAvailable:    8000000 kB\n")
+    (proc / "self" / "cgroup").write_text("0::/\n")
+    cgroup.mkdir()
+    assert sweep.available_memory(proc, cgroup) == 8_192_000_000  # no limit readable
+    (cgroup / "memory.max").write_text("max\n")
+    (cgroup / "memory.current").write_text("1000\n")
+    assert sweep.available_memory(proc, cgroup) == 8_192_000_000  # v2, unlimited
+    (cgroup / "memory.max").write_text("3000000000\n")
+    assert sweep.available_memory(proc, cgroup) == 3_000_000_000 - 1000  # v2 limit
+    # cgroup v1, the process in a nested group whose limit is lower than its parent's
+    (proc / "self" / "cgroup").write_text("4:memory:/jobs/a\n1:cpu:/\nnot a cgroup line\n")
+    (cgroup / "memory.max").unlink()
+    nested = cgroup / "memory" / "jobs" / "a"
+    nested.mkdir(parents=True)
+    for where, limit in ((cgroup / "memory", 9_000_000_000), (nested, 2_000_000_000)):
+        (where / "memory.limit_in_bytes").write_text(f"{limit}\n")
+        (where / "memory.usage_in_bytes").write_text("500000000\n")
+    assert sweep.available_memory(proc, cgroup) == 1_500_000_000
+    (proc / "meminfo").unlink()
+    assert sweep.available_memory(proc, cgroup) == 1_500_000_000
+    assert sweep.available_memory(tmp_path / "none", tmp_path / "none") is None
+    real = sweep.available_memory()
+    assert real is None or real > 0
+
+
 def test_a_sweep_needs_one_row_of_hparams_per_key():
     # Refused before anything is compiled: three rows for two keys used to train two runs
     # and drop the third row silently.
