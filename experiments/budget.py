@@ -38,7 +38,14 @@ import numpy as np  # noqa: E402
 from dcjax import checkpoint, sweep  # noqa: E402
 from dcjax.networks import zero_params  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
-from experiments.common import machine, mean_stderr, out_dir, use_all_cores, write_json  # noqa: E402
+from experiments.common import (  # noqa: E402
+    holds_out,
+    machine,
+    mean_stderr,
+    out_dir,
+    use_all_cores,
+    write_json,
+)
 from experiments.crosswalk import chosen_metrics  # noqa: E402
 from experiments.training import (  # noqa: E402
     SELECT_HELP,
@@ -107,6 +114,7 @@ def single_budgets(preset: dict) -> list[int]:
     return sorted({*preset["budgets"], *(b - c for b in preset["budgets"])})
 
 
+@holds_out
 def run(out: Path, preset_name: str = "full", select: str = "best") -> dict:
     preset = preset_for(preset_name, select)
     out.mkdir(parents=True, exist_ok=True)

@@ -1,11 +1,17 @@
-"""Helpers shared by the experiment commands: atomic JSON results, argument checks."""
+"""Helpers shared by the experiment commands: atomic JSON results, argument checks, one
+command at a time per results folder."""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import functools
+import inspect
 import json
 import os
 import platform
+import sys
+import time
 from pathlib import Path
 
 import jax
@@ -19,6 +25,83 @@ def write_json(path: Path, payload: dict) -> None:
     with checkpoint.atomic_file(path, "w") as f:
         json.dump(payload, f, indent=2, sort_keys=False)
         f.write("\n")
+
+
+LOCK_NAME = ".dcjax.lock"
+_held: dict[Path, int] = {}  # folders this process holds, with its nesting depth
+
+
+class FolderInUse(RuntimeError):
+    """Another process is writing into the results folder."""
+
+
+@contextlib.contextmanager
+def exclusive(out: Path):
+    """Hold ``out`` for this process: a second command writing into the same folder (the same
+    job started twice, or a figure's own command beside ``reproduce``) stops at once with
+    :class:`FolderInUse` naming the first, instead of racing it for the same files. The lock
+    (``flock`` on ``out/.dcjax.lock``) goes with the process, also when it is killed, so a
+    resumed run finds the folder free. Re-entrant within a process (``reproduce`` holds the
+    folder, then each figure's run). Where the file system has no locks, nothing is held."""
+    out = Path(out)
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    key = out.resolve()
+    if key in _held:
+        _held[key] += 1
+        try:
+            yield
+        finally:
+            _held[key] -= 1
+        return
+    try:
+        import fcntl
+    except ImportError:  # not POSIX
+        fcntl = None
+    f = open(out / LOCK_NAME, "a+")  # noqa: SIM115  (held until the end of the block)
+    try:
+        if fcntl is not None:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                f.seek(0)
+                holder = f.read().strip() or "unknown process"
+                raise FolderInUse(
+                    f"{out} is in use by another dcjax command ({holder}): wait for it to "
+                    "finish (a rerun then resumes its work), or write elsewhere with --out"
+                ) from None
+            except OSError:
+                pass  # no locks on this file system
+        f.seek(0)
+        f.truncate()
+        started = time.strftime("%Y-%m-%d %H:%M:%S")
+        f.write(f"pid {os.getpid()}, started {started}: {' '.join(sys.argv)}\n")
+        f.flush()
+        _held[key] = 1
+        try:
+            yield
+        finally:
+            del _held[key]
+            if [p.name for p in out.iterdir()] == [LOCK_NAME]:
+                # Nothing written (a refused argument): leave no trace, not even the folder.
+                (out / LOCK_NAME).unlink()
+                if created:
+                    out.rmdir()
+    finally:
+        f.close()  # releases the lock
+
+
+def holds_out(fn):
+    """Decorate a command's function that writes into its ``out`` argument: it runs holding
+    that folder (:func:`exclusive`)."""
+    signature = inspect.signature(fn)
+
+    @functools.wraps(fn)
+    def held(*args, **kwargs):
+        with exclusive(Path(signature.bind(*args, **kwargs).arguments["out"])):
+            return fn(*args, **kwargs)
+
+    return held
 
 
 def _int_at_least(text: str, low: int, what: str) -> int:

@@ -43,6 +43,7 @@ from envs_jax import crosswalk as cw
 from envs_jax import render
 from envs_jax.wrappers import KMarkov
 from experiments.common import (
+    holds_out,
     machine,
     mean_stderr,
     out_dir,
@@ -192,6 +193,7 @@ def learned_metrics(metrics: dict, i: int, chunk: int, params: cw.CrosswalkParam
     }
 
 
+@holds_out
 def single(
     seeds: int,
     budget: int,

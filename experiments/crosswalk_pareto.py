@@ -39,7 +39,14 @@ from tqdm import tqdm  # noqa: E402
 from dcjax import checkpoint, dqn, sweep  # noqa: E402
 from dcjax.networks import zero_params  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
-from experiments.common import machine, out_dir, positive_int, use_all_cores, write_json  # noqa: E402
+from experiments.common import (  # noqa: E402
+    holds_out,
+    machine,
+    out_dir,
+    positive_int,
+    use_all_cores,
+    write_json,
+)
 from experiments.crosswalk import chosen_metrics  # noqa: E402
 from experiments.training import (  # noqa: E402
     SELECT_HELP,
@@ -196,6 +203,7 @@ def summary(methods: dict) -> dict:
 # The experiment
 
 
+@holds_out
 def run(
     out: Path, preset_name: str = "full", configs: int | None = None, select: str = "best"
 ) -> dict:

@@ -41,6 +41,7 @@ from dcjax.evaluate import fixed_or_random_policy, make_evaluator
 from dcjax.networks import mlp_qmodel
 from envs_jax.fisheries import Fisheries, multi_boat, single_boat
 from experiments.common import (
+    holds_out,
     machine,
     mean_stderr,
     out_dir,
@@ -195,6 +196,7 @@ def chosen_scores(result, trainer: dqn.Trainer, params, select: str, hparams=Non
     return flat, selected, rescore(trainer, params, flat, run_hypers(hparams, len(selected)))
 
 
+@holds_out
 def single(
     seeds: int,
     budget: int,

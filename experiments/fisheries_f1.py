@@ -44,7 +44,7 @@ from dcjax.evaluate import fixed_or_random_policy, make_evaluator, switch_policy
 from dcjax.networks import per_agent_qmodel, zero_params  # noqa: E402
 from envs_jax.fisheries import Fisheries, multi_boat, single_boat  # noqa: E402
 from envs_jax.wrappers import GlobalReward  # noqa: E402
-from experiments.common import machine, mean_stderr, write_json  # noqa: E402
+from experiments.common import holds_out, machine, mean_stderr, write_json  # noqa: E402
 from experiments.fisheries import chosen_scores  # noqa: E402
 from experiments.training import (  # noqa: E402
     check_select,
@@ -195,6 +195,7 @@ def correction_hparams(lam: float, lo=None) -> dqn.HParams:
     return dqn.FISHERIES_HPARAMS.replace(q=q)
 
 
+@holds_out
 def figure(
     out: Path,
     quick: bool = False,
@@ -414,6 +415,7 @@ def figure(
     return payload
 
 
+@holds_out
 def select_regularization(
     out: Path,
     preset_name: str = "full",

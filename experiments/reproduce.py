@@ -28,7 +28,14 @@ import jax
 
 from experiments import budget, crosswalk_curves, crosswalk_pareto, fisheries_f1, policy_slices
 from experiments import crosswalk_methods as cm
-from experiments.common import machine, out_dir, positive_int, use_all_cores, write_json
+from experiments.common import (
+    holds_out,
+    machine,
+    out_dir,
+    positive_int,
+    use_all_cores,
+    write_json,
+)
 from experiments.training import SELECT_HELP, SELECTIONS, check_select
 
 STAGES = ("f1", "f2", "f3", "f4", "f5")
@@ -53,6 +60,7 @@ def enable_compile_cache(path: Path) -> None:
     jax.config.update("jax_persistent_cache_enable_xla_caches", "none")
 
 
+@holds_out
 def run(
     out: Path,
     preset: str = "full",

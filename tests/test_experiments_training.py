@@ -229,3 +229,32 @@ def test_a_sweeps_state_stays_until_its_results_are_recorded(tmp_path):
     training.discard_state(tmp_path, "s")
     assert not path.exists()
     training.discard_state(tmp_path, "s")  # nothing left to remove: no error
+
+
+def test_a_results_folder_takes_one_command_at_a_time(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    from experiments import common, reproduce
+
+    hold = (
+        "import time\nfrom experiments import common\n"
+        f"with common.exclusive({str(tmp_path)!r}):\n"
+        "    print('held', flush=True)\n    time.sleep(600)\n"
+    )
+    holder = subprocess.Popen([sys.executable, "-c", hold], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        # Refused at once, naming the other process, before any work.
+        with pytest.raises(common.FolderInUse, match=f"in use by .*pid {holder.pid}"):
+            reproduce.run(tmp_path, "tiny")
+        with pytest.raises(common.FolderInUse):
+            fi_exp.single(1, 2000, out=tmp_path)
+        assert list(tmp_path.iterdir()) == [tmp_path / common.LOCK_NAME]
+    finally:
+        holder.kill()  # as a killed run: the kernel releases its lock
+        holder.wait()
+    with common.exclusive(tmp_path), common.exclusive(tmp_path):  # free; re-entrant
+        assert f"pid {os.getpid()}" in (tmp_path / common.LOCK_NAME).read_text()
+    assert not common._held
