@@ -65,11 +65,12 @@ def test_paper_fixed_action_scores(runner):
         assert abs(runner(jax.random.key(5), theta).mean - value) < tolerance[theta]
 
 
-def test_normal_sampler_changes_reference_scores_by_less_than_001():
-    exact, approx = multi_boat(), multi_boat(sampler="normal")
+def test_normal_sampler_changes_reference_scores_by_less_than_001(runner):
+    approx = multi_boat(sampler="normal")
+    # The exact sampler's evaluator is the module's (400 episodes): one compilation fewer.
     runs = [
-        make_evaluator(ENV, p, fixed_or_random_policy(ENV.action_space(p)), 300, 100)
-        for p in (exact, approx)
+        runner,
+        make_evaluator(ENV, approx, fixed_or_random_policy(ENV.action_space(approx)), 400, 100),
     ]
     for theta in (2, 3):  # the two policies whose scores are resolved to 1e-3
         scores = [run(jax.random.key(8), theta).mean for run in runs]
