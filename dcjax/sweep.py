@@ -122,9 +122,26 @@ def padded_runs(num_runs: int) -> int:
     return -(-num_runs // devices) * devices
 
 
+def _page_cache(base: Path) -> int:
+    """Bytes of file-backed pages (page cache) charged to the cgroup at ``base``: the kernel
+    reclaims them before it fails an allocation, and writing checkpoints fills them."""
+    try:
+        text = (base / "memory.stat").read_text()
+    except OSError:
+        return 0
+    stat = dict(line.split() for line in text.splitlines() if len(line.split()) == 2)
+    try:  # v1 reports its hierarchy's totals as total_*
+        return sum(
+            int(stat.get(f"total_{k}", stat.get(k, 0))) for k in ("active_file", "inactive_file")
+        )
+    except ValueError:
+        return 0
+
+
 def _cgroup_room(proc: Path, cgroup_root: Path) -> int | None:
-    """Bytes the memory cgroup of this process (a container's limit) still allows, the
-    smallest over the limits that can be read (cgroup v2 and v1); None where none is set."""
+    """Bytes the memory cgroup of this process (a container's limit) still allows, its page
+    cache counted as free, the smallest over the limits that can be read (cgroup v2 and v1);
+    None where none is set."""
     rooms = []
     try:
         lines = (proc / "self" / "cgroup").read_text().splitlines()
@@ -147,7 +164,8 @@ def _cgroup_room(proc: Path, cgroup_root: Path) -> int | None:
             limit = (base / limit_name).read_text().strip()
             if limit == "max":
                 continue
-            rooms.append(int(limit) - int((base / usage_name).read_text()))
+            used = int((base / usage_name).read_text()) - _page_cache(base)
+            rooms.append(int(limit) - max(used, 0))
         except (OSError, ValueError):
             continue
     return min(rooms) if rooms else None

@@ -174,6 +174,11 @@ def test_the_memory_left_is_the_kernels_estimate_capped_by_the_containers_limit(
     assert sweep.available_memory(proc, cgroup) == 8_192_000_000  # v2, unlimited
     (cgroup / "memory.max").write_text("3000000000\n")
     assert sweep.available_memory(proc, cgroup) == 3_000_000_000 - 1000  # v2 limit
+    # The group's page cache (checkpoints just written) counts as free, its shared memory not
+    (cgroup / "memory.current").write_text("2500000000\n")
+    stat = "anon 400000000\nshmem 100000000\nactive_file 1500000000\ninactive_file 500000000\n"
+    (cgroup / "memory.stat").write_text(stat)
+    assert sweep.available_memory(proc, cgroup) == 3_000_000_000 - 500_000_000
     # cgroup v1, the process in a nested group whose limit is lower than its parent's
     (proc / "self" / "cgroup").write_text("4:memory:/jobs/a\n1:cpu:/\nnot a cgroup line\n")
     (cgroup / "memory.max").unlink()
@@ -181,7 +186,8 @@ def test_the_memory_left_is_the_kernels_estimate_capped_by_the_containers_limit(
     nested.mkdir(parents=True)
     for where, limit in ((cgroup / "memory", 9_000_000_000), (nested, 2_000_000_000)):
         (where / "memory.limit_in_bytes").write_text(f"{limit}\n")
-        (where / "memory.usage_in_bytes").write_text("500000000\n")
+        (where / "memory.usage_in_bytes").write_text("700000000\n")
+    (nested / "memory.stat").write_text("cache 300000000\ntotal_inactive_file 200000000\n")
     assert sweep.available_memory(proc, cgroup) == 1_500_000_000
     (proc / "meminfo").unlink()
     assert sweep.available_memory(proc, cgroup) == 1_500_000_000
