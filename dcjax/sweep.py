@@ -191,11 +191,16 @@ def _gb(n: float) -> str:
     return f"{n / 1e9:.2f} GB" if n >= 1e9 else f"{n / 1e6:.1f} MB"
 
 
+class SweepTooLarge(MemoryError):
+    """A sweep's training state would not fit in the memory left (:func:`check_memory`)."""
+
+
 def check_memory(per_run: Any, executed_runs: int) -> None:
-    """A MemoryError, before anything compiles, where the training state of a sweep on the
-    CPU cannot fit in the memory left: Linux would otherwise kill the process part-way, with
-    no message, once the replay buffers are filled in. ``per_run``: one run's state (arrays or
-    shapes); ``executed_runs``: how many the sweep holds at once (padding included).
+    """A :class:`SweepTooLarge` (a MemoryError), before anything compiles, where the training
+    state of a sweep on the CPU cannot fit in the memory left: Linux would otherwise kill the
+    process part-way, with no message, once the replay buffers are filled in. ``per_run``:
+    one run's state (arrays or shapes); ``executed_runs``: how many the sweep holds at once
+    (padding included).
 
     Only the state is counted: checkpoints copy it to the host as well, so a sweep that
     checkpoints may still need up to about twice as much. ``DCJAX_MEMORY_CHECK=0`` skips the
@@ -212,7 +217,7 @@ def check_memory(per_run: Any, executed_runs: int) -> None:
     )
     need = one * executed_runs
     if need > room:
-        raise MemoryError(
+        raise SweepTooLarge(
             f"the training state of {executed_runs} runs needs {_gb(need)} ({_gb(one)} per run, "
             f"its replay buffer included) and {_gb(room)} of memory is available: train "
             "fewer runs at a time, or with a smaller buffer_size (DCJAX_MEMORY_CHECK=0 to try "

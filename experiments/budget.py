@@ -39,6 +39,7 @@ from dcjax import checkpoint, sweep  # noqa: E402
 from dcjax.networks import zero_params  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
 from experiments.common import (  # noqa: E402
+    command,
     holds_out,
     machine,
     mean_stderr,
@@ -341,6 +342,7 @@ def plot(payload: dict, path: Path) -> None:
     plt.close(fig)
 
 
+@command
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m experiments.budget",

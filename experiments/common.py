@@ -104,6 +104,21 @@ def holds_out(fn):
     return held
 
 
+def command(main):
+    """Decorate a command's ``main(argv)``: the errors a user acts on rather than debugs (the
+    folder in use by another command, a sweep too large for the memory left) end it with
+    their message instead of a traceback."""
+
+    @functools.wraps(main)
+    def run(argv=None):
+        try:
+            return main(argv)
+        except (FolderInUse, sweep.SweepTooLarge) as err:
+            raise SystemExit(f"error: {err}") from None
+
+    return run
+
+
 def _int_at_least(text: str, low: int, what: str) -> int:
     try:
         value = int(text)

@@ -43,6 +43,7 @@ from envs_jax import crosswalk as cw
 from envs_jax import render
 from envs_jax.wrappers import KMarkov
 from experiments.common import (
+    command,
     holds_out,
     machine,
     mean_stderr,
@@ -391,6 +392,7 @@ def render_episode(
     }
 
 
+@command
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m experiments.crosswalk",

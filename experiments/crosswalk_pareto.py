@@ -40,6 +40,7 @@ from dcjax import checkpoint, dqn, sweep  # noqa: E402
 from dcjax.networks import zero_params  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
 from experiments.common import (  # noqa: E402
+    command,
     holds_out,
     machine,
     out_dir,
@@ -421,6 +422,7 @@ def print_summary(payload: dict) -> None:
         )
 
 
+@command
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m experiments.crosswalk_pareto",

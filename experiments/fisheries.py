@@ -41,6 +41,7 @@ from dcjax.evaluate import fixed_or_random_policy, make_evaluator
 from dcjax.networks import mlp_qmodel
 from envs_jax.fisheries import Fisheries, multi_boat, single_boat
 from experiments.common import (
+    command,
     holds_out,
     machine,
     mean_stderr,
@@ -300,6 +301,7 @@ def print_table(payload: dict) -> None:
         )
 
 
+@command
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m experiments.fisheries", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)

@@ -29,6 +29,7 @@ import jax
 from experiments import budget, crosswalk_curves, crosswalk_pareto, fisheries_f1, policy_slices
 from experiments import crosswalk_methods as cm
 from experiments.common import (
+    command,
     holds_out,
     machine,
     out_dir,
@@ -403,6 +404,7 @@ def render_report(out: Path, log: dict) -> str:
     return "\n".join(lines)
 
 
+@command
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m experiments.reproduce",

@@ -251,6 +251,8 @@ def test_a_results_folder_takes_one_command_at_a_time(tmp_path):
             reproduce.run(tmp_path, "tiny")
         with pytest.raises(common.FolderInUse):
             fi_exp.single(1, 2000, out=tmp_path)
+        with pytest.raises(SystemExit, match=f"^error: {tmp_path} is in use"):  # no traceback
+            fi_exp.main(["single", "--seeds", "1", "--budget", "2000", "--out", str(tmp_path)])
         assert list(tmp_path.iterdir()) == [tmp_path / common.LOCK_NAME]
     finally:
         holder.kill()  # as a killed run: the kernel releases its lock
@@ -258,3 +260,14 @@ def test_a_results_folder_takes_one_command_at_a_time(tmp_path):
     with common.exclusive(tmp_path), common.exclusive(tmp_path):  # free; re-entrant
         assert f"pid {os.getpid()}" in (tmp_path / common.LOCK_NAME).read_text()
     assert not common._held
+
+
+def test_a_sweep_too_large_for_the_memory_ends_the_command_with_its_sizes(tmp_path, monkeypatch):
+    from dcjax import sweep
+
+    monkeypatch.setattr(sweep, "available_memory", lambda: 1_000_000)
+    monkeypatch.delenv("DCJAX_MEMORY_CHECK", raising=False)
+    args = ["single", "--seeds", "2", "--budget", "2000", "--out", str(tmp_path)]
+    with pytest.raises(SystemExit, match=r"^error: the training state of 2 runs needs .* MB"):
+        fi_exp.main(args)
+    assert not list(tmp_path.iterdir())  # nothing written
