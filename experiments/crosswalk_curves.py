@@ -21,7 +21,13 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from experiments import crosswalk_methods as cm  # noqa: E402
-from experiments.common import out_dir, use_all_cores, write_json  # noqa: E402
+from experiments.common import (  # noqa: E402
+    command,
+    holds_out,
+    out_dir,
+    use_all_cores,
+    write_json,
+)
 from experiments.crosswalk_pareto import representative  # noqa: E402
 
 METHODS = ("dqn", "maxsum_correction", "maxmin_correction")
@@ -36,6 +42,7 @@ def settles_at(samples: list[int], crash: list[float], level: float = NEAR_ZERO)
     return None
 
 
+@holds_out
 def run(out: Path) -> dict:
     path = out / "pareto.json"
     if not path.exists():
@@ -105,6 +112,7 @@ def plot(payload: dict, path: Path) -> None:
     plt.close(fig)
 
 
+@command
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m experiments.crosswalk_curves",

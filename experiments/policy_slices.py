@@ -28,7 +28,13 @@ from matplotlib.patches import Patch  # noqa: E402
 
 from envs_jax import crosswalk as cw  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
-from experiments.common import out_dir, use_all_cores, write_json  # noqa: E402
+from experiments.common import (  # noqa: E402
+    command,
+    holds_out,
+    out_dir,
+    use_all_cores,
+    write_json,
+)
 from experiments.crosswalk import HISTORY  # noqa: E402
 from experiments.crosswalk_pareto import representative  # noqa: E402
 
@@ -63,6 +69,7 @@ def action_map(q, params: cw.CrosswalkParams) -> np.ndarray:
     return np.asarray(actions).reshape(xs.shape)
 
 
+@holds_out
 def run(out: Path) -> dict:
     path = out / "pareto.json"
     if not path.exists():
@@ -144,6 +151,7 @@ def plot(payload: dict, path: Path) -> None:
     plt.close(fig)
 
 
+@command
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m experiments.policy_slices",
