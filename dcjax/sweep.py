@@ -197,8 +197,9 @@ class SweepTooLarge(MemoryError):
 
 def check_memory(per_run: Any, executed_runs: int) -> None:
     """A :class:`SweepTooLarge` (a MemoryError), before anything compiles, where the training
-    state of a sweep on the CPU cannot fit in the memory left: Linux would otherwise kill the
-    process part-way, with no message, once the replay buffers are filled in. ``per_run``:
+    state of a sweep on the CPU cannot fit in the memory left: with Linux's overcommit such a
+    sweep would otherwise fail part-way, typically killed with no message, once its replay
+    buffers are filled in. ``per_run``:
     one run's state (arrays or shapes); ``executed_runs``: how many the sweep holds at once
     (padding included).
 
@@ -212,9 +213,8 @@ def check_memory(per_run: Any, executed_runs: int) -> None:
     room = available_memory()
     if room is None:
         return
-    one = sum(
-        int(np.prod(x.shape)) * getattr(x.dtype, "itemsize", 8) for x in jax.tree.leaves(per_run)
-    )
+    # PRNG key leaves have an itemsize too (8 bytes for threefry's two words).
+    one = sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in jax.tree.leaves(per_run))
     need = one * executed_runs
     if need > room:
         raise SweepTooLarge(
