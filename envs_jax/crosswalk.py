@@ -4,7 +4,11 @@ An ego car drives along a two-lane road (towards +x) through a crosswalk at x = 
 obstacle on its right partly hides. Up to ``max_peds`` pedestrians walk across (towards +y). The
 car chooses one of four longitudinal accelerations every decision period; the episode ends in a
 collision (reward -1), a success when the car centre passes x = 37 (reward +1), or a time-out
-after ``max_steps`` decision steps (reward 0, a truncation).
+after ``max_steps`` decision steps (reward 0; a truncation unless ``timeout_terminal``).
+
+Two environments (``ENVS``): ``paper``, the default, has pedestrians appearing over time and a
+40-step (20 s) time-out, as the paper and the authors' 2018 simulator; ``released_2019`` has the
+initial pedestrians only and a 100-step time-out, as the authors' 2019 experiment scripts.
 
 One decision step holds the action for ``decision_period / sim_dt`` simulation steps; every
 simulation step moves the car, moves the pedestrians, redraws their speeds, removes the ones
@@ -18,9 +22,9 @@ where a visible pedestrian is seen with Gaussian sensor noise and a hidden or ab
 constant ``(y, v) = (-11, 0)``, i.e. ``(-2.2, 0)`` normalised. Visibility: the segment from the
 car's front to the pedestrian centre misses the obstacle rectangle.
 
-Presets: ``train()`` and ``evaluation()`` are the two configurations of the spec's table (any
-field can be overridden, e.g. ``train(max_peds=1)`` is the single-pedestrian local problem,
-also available as ``single_pedestrian("train")``).
+Presets: ``train(env)`` and ``evaluation(env)`` are the two configurations of the spec's table
+for either environment (any field can be overridden, e.g. ``train(max_peds=1)`` is the
+single-pedestrian local problem, also available as ``single_pedestrian("train")``).
 """
 
 from __future__ import annotations
@@ -53,15 +57,19 @@ class CrosswalkParams:
     pos_noise: float = 0.5  # std of the observed pedestrian y
     vel_noise: float = 0.5  # std of the observed pedestrian speed
     no_ped_prob: float = 0.3  # probability that an episode starts with no pedestrian at all
-    p_birth: float = 0.3  # otherwise each slot is occupied independently with this probability
-    max_steps: int = 100  # decision steps before the time-out
+    p_birth: float = 0.3  # initial occupancy of a slot, and the appearance probability per step
+    max_steps: int = 40  # decision steps before the time-out (20 s; 100 in released_2019)
     discount: float = 0.99
     max_peds: int = struct.field(pytree_node=False, default=10)
     decision_period: float = struct.field(pytree_node=False, default=0.5)
     sim_dt: float = struct.field(pytree_node=False, default=0.5)
-    # Off by default, as in the released experiments: an absent slot is re-filled at each
-    # decision step with this probability by a pedestrian entering at y = ped_y_min.
-    appear_prob: float = struct.field(pytree_node=False, default=0.0)
+    # The paper's model (2018 simulator): initial pedestrians fill slots 0..m-1, and at every
+    # decision step one may appear above the highest occupied slot. False: released_2019's
+    # independent initial slots and no appearances.
+    appearances: bool = struct.field(pytree_node=False, default=True)
+    # The time-out as a termination (the paper's MDP text) instead of a truncation (the
+    # authors' learner); the metrics count it as a time-out either way.
+    timeout_terminal: bool = struct.field(pytree_node=False, default=False)
     accelerations: tuple[float, ...] = struct.field(pytree_node=False, default=ACCELERATIONS)
 
     # Ego car: point mass, 4.0 x 1.8 box centred on the lane centre line y = 0.
@@ -134,7 +142,9 @@ def validate(p: CrosswalkParams) -> None:
     )
     for name in ("ped_speed_noise", "pos_noise", "vel_noise"):
         check(float(getattr(p, name)) >= 0, name, "must be non-negative", getattr(p, name))
-    for name in ("no_ped_prob", "p_birth", "appear_prob"):
+    for name in ("appearances", "timeout_terminal"):
+        check(isinstance(getattr(p, name), bool), name, "must be a bool", getattr(p, name))
+    for name in ("no_ped_prob", "p_birth"):
         check(0 <= float(getattr(p, name)) <= 1, name, "must lie in [0, 1]", getattr(p, name))
     check(
         float(p.max_steps) >= 1 and float(p.max_steps) == int(p.max_steps),
@@ -170,23 +180,44 @@ def validate(p: CrosswalkParams) -> None:
     check(all(s > 0 for s in p.obs_scale), "obs_scale", "must be positive", p.obs_scale)
 
 
-def train(**overrides: Any) -> CrosswalkParams:
+# The two environments of shared/spec/crosswalk.md ("Two environments").
+ENVS: dict[str, dict[str, Any]] = {
+    "paper": dict(appearances=True, max_steps=40),
+    "released_2019": dict(appearances=False, max_steps=100),
+}
+DEFAULT_ENV = "paper"
+ENV_HELP = (
+    "the crosswalk: 'paper' (default; pedestrians appear over time, 20 s time-out) or "
+    "'released_2019' (initial pedestrians only, 50 s time-out, as the 2019 scripts)"
+)
+
+
+def env_facts(env: str) -> dict[str, Any]:
+    """The fields that make ``env`` ("paper" or "released_2019")."""
+    if env not in ENVS:
+        raise ValueError(f"invalid env={env!r}: one of {sorted(ENVS)}")
+    return ENVS[env]
+
+
+def train(env: str = DEFAULT_ENV, **overrides: Any) -> CrosswalkParams:
     """The training configuration (simulation step 0.5 s, speed noise 1.0, no_ped_prob 0.3)."""
-    return CrosswalkParams(**overrides)
+    return CrosswalkParams(**{**env_facts(env), **overrides})
 
 
-def evaluation(**overrides: Any) -> CrosswalkParams:
+def evaluation(env: str = DEFAULT_ENV, **overrides: Any) -> CrosswalkParams:
     """The evaluation configuration (step 0.1 s, action held 5 steps, noise 0.5, no_ped 0.1)."""
     base = dict(sim_dt=0.1, ped_speed_noise=0.5, no_ped_prob=0.1)
-    return CrosswalkParams(**{**base, **overrides})
+    return CrosswalkParams(**{**env_facts(env), **base, **overrides})
 
 
-def single_pedestrian(config: str = "train", **overrides: Any) -> CrosswalkParams:
+def single_pedestrian(
+    config: str = "train", env: str = DEFAULT_ENV, **overrides: Any
+) -> CrosswalkParams:
     """The local problem of the decomposition: one pedestrian slot."""
     presets = {"train": train, "eval": evaluation}
     if config not in presets:
         raise ValueError(f"invalid config={config!r}: one of {sorted(presets)}")
-    return presets[config](**{"max_peds": 1, **overrides})
+    return presets[config](env, **{"max_peds": 1, **overrides})
 
 
 @struct.dataclass
@@ -198,6 +229,7 @@ class CrosswalkState:
     ped_v: jax.Array  # (n,) float32
     present: jax.Array  # (n,) bool: the slot holds a pedestrian
     t: jax.Array  # () int32, decision steps elapsed
+    no_ped: jax.Array  # () bool: a no-pedestrian episode (nobody appears in it)
 
 
 # --------------------------------------------------------------------------------------------
@@ -268,32 +300,41 @@ class Crosswalk(Environment[CrosswalkState, CrosswalkParams]):
         x_lo, x_hi = params.ped_x
         y_lo, y_hi = params.ped_y
         no_ped = u_none < params.no_ped_prob
+        born = (u_birth < params.p_birth) & ~no_ped
+        if params.appearances:
+            # m ~ Binomial(n, p_birth) initial pedestrians, in slots 0..m-1.
+            born = jnp.arange(n) < jnp.sum(born)
         state = CrosswalkState(
             ego_x=jnp.float32(params.ego_start_x),
             ego_v=v_lo + (v_hi - v_lo) * u_ego,
             ped_x=x_lo + (x_hi - x_lo) * u_x,
             ped_y=y_lo + jnp.floor((y_hi - y_lo + 1) * u_y),  # integers y_lo..y_hi
             ped_v=params.ped_start_v_max * u_v,
-            present=(u_birth < params.p_birth) & ~no_ped,
+            present=born,
             t=jnp.int32(0),
+            no_ped=no_ped,
         )
         return self.observe(u_obs, state, params), state
 
     def step(self, key, state: CrosswalkState, action, params: CrosswalkParams):
         n, substeps = params.max_peds, params.substeps
-        refill = params.appear_prob > 0
-        u = sampling.uniform(key, ((substeps + 2 + 3 * refill) * n,))
+        u = sampling.uniform(key, ((substeps + 2) * n + 3 * params.appearances,))
         u_speed = u[: substeps * n].reshape(substeps, n)
         u_obs = u[substeps * n : (substeps + 2) * n]
         accel = jnp.asarray(params.accelerations, jnp.float32)[action]
 
+        ped_x, ped_y, ped_v, present = state.ped_x, state.ped_y, state.ped_v, state.present
+        if params.appearances:
+            u_new = u[(substeps + 2) * n :]
+            ped_x, ped_y, ped_v, present = appear(
+                u_new, ped_x, ped_y, ped_v, present, state.no_ped, params
+            )
         ego_x, ego_v = state.ego_x, state.ego_v
-        ped_y, ped_v, present = state.ped_y, state.ped_v, state.present
         crash = success = jnp.bool_(False)
         for s in range(substeps):  # static and short (1 or 5): unrolled
             x1, v1 = ego_motion(ego_x, ego_v, accel, params.sim_dt, params.ego_max_v)
             y1, pv1, present1 = pedestrian_motion(ped_y, ped_v, present, u_speed[s], params)
-            crash1 = collides(x1, state.ped_x, y1, present1, params)
+            crash1 = collides(x1, ped_x, y1, present1, params)
             success1 = ~crash1 & (x1 >= params.goal_x)
             # After an outcome the rest of the decision step does not happen.
             live = ~(crash | success)
@@ -303,22 +344,20 @@ class Crosswalk(Environment[CrosswalkState, CrosswalkParams]):
             crash = crash | (live & crash1)
             success = success | (live & success1)
 
-        ped_x = state.ped_x
-        if refill:
-            u_new, u_x, u_v = (u[(substeps + 2 + i) * n : (substeps + 3 + i) * n] for i in range(3))
-            enter = ~present & (u_new < params.appear_prob) & ~(crash | success)
-            x_lo, x_hi = params.ped_x
-            ped_x = jnp.where(enter, x_lo + (x_hi - x_lo) * u_x, ped_x)
-            ped_y = jnp.where(enter, jnp.float32(params.ped_y[0]), ped_y)
-            ped_v = jnp.where(enter, params.ped_start_v_max * u_v, ped_v)
-            present = present | enter
-
         t = state.t + 1
         next_state = CrosswalkState(
-            ego_x=ego_x, ego_v=ego_v, ped_x=ped_x, ped_y=ped_y, ped_v=ped_v, present=present, t=t
+            ego_x=ego_x,
+            ego_v=ego_v,
+            ped_x=ped_x,
+            ped_y=ped_y,
+            ped_v=ped_v,
+            present=present,
+            t=t,
+            no_ped=state.no_ped,
         )
-        terminated = crash | success
-        timeout = (t >= params.max_steps) & ~terminated
+        timeout = (t >= params.max_steps) & ~(crash | success)
+        terminated = crash | success | (timeout & params.timeout_terminal)
+        truncated = timeout & (not params.timeout_terminal)
         reward = success.astype(jnp.float32) - crash.astype(jnp.float32)
         info = {
             "crash": crash,
@@ -327,7 +366,7 @@ class Crosswalk(Environment[CrosswalkState, CrosswalkParams]):
             "elapsed": t.astype(jnp.float32) * params.decision_period,
         }
         obs = self.observe(u_obs, next_state, params)
-        return obs, next_state, reward, terminated, timeout, info
+        return obs, next_state, reward, terminated, truncated, info
 
     def observe(self, u_obs: jax.Array, state: CrosswalkState, params: CrosswalkParams):
         """The normalised observation from the state and 2n uniforms for the sensor noise."""
@@ -343,6 +382,26 @@ class Crosswalk(Environment[CrosswalkState, CrosswalkParams]):
 
     def action_space(self, params: CrosswalkParams) -> Discrete:
         return Discrete(len(params.accelerations))
+
+
+def appear(u, ped_x, ped_y, ped_v, present, no_ped, params: CrosswalkParams):
+    """The paper's appearances, once per decision step before the pedestrians move.
+
+    ``u``: 3 uniforms (whether, x, speed). With probability ``p_birth`` a pedestrian enters the
+    slot just above the highest occupied one, at the start of the crosswalk: a vacated slot
+    below it stays empty, and nobody enters while the top slot is occupied or in a
+    no-pedestrian episode (the 2018 simulator gives a newcomer the highest id plus one).
+    """
+    n = params.max_peds
+    slots = jnp.arange(n)
+    highest = jnp.max(jnp.where(present, slots, -1))
+    enter = ~no_ped & (highest < n - 1) & (u[0] < params.p_birth)
+    new = enter & (slots == highest + 1)
+    x_lo, x_hi = params.ped_x
+    ped_x = jnp.where(new, x_lo + (x_hi - x_lo) * u[1], ped_x)
+    ped_y = jnp.where(new, jnp.float32(params.ped_y[0]), ped_y)
+    ped_v = jnp.where(new, params.ped_start_v_max * u[2], ped_v)
+    return ped_x, ped_y, ped_v, present | new
 
 
 def ego_motion(x, v, accel, dt, max_v):

@@ -37,6 +37,7 @@ import numpy as np  # noqa: E402
 
 from dcjax import checkpoint, sweep  # noqa: E402
 from dcjax.networks import zero_params  # noqa: E402
+from envs_jax import crosswalk as cw  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
 from experiments.common import (  # noqa: E402
     command,
@@ -94,13 +95,14 @@ SCHEDULES = {  # (exploration fraction, final epsilon): the paper's best
 }
 
 
-def preset_for(name: str, select: str = "best") -> dict:
+def preset_for(name: str, select: str = "best", env: str = cw.DEFAULT_ENV) -> dict:
     """A preset's settings, with which network of each run is kept
-    (``experiments.training.SELECTIONS``)."""
+    (``experiments.training.SELECTIONS``) and the environment preset."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}: one of {sorted(PRESETS)}")
     check_select(select)
-    preset = {**json.loads(json.dumps(PRESETS[name])), "select": select}
+    cw.env_facts(env)
+    preset = {**json.loads(json.dumps(PRESETS[name])), "select": select, "env": env}
     if any(b <= preset["correction"] for b in preset["budgets"]):
         raise ValueError("every budget must exceed the correction's samples")
     for b in [*preset["budgets"], preset["correction"]]:
@@ -116,8 +118,10 @@ def single_budgets(preset: dict) -> list[int]:
 
 
 @holds_out
-def run(out: Path, preset_name: str = "full", select: str = "best") -> dict:
-    preset = preset_for(preset_name, select)
+def run(
+    out: Path, preset_name: str = "full", select: str = "best", env: str = cw.DEFAULT_ENV
+) -> dict:
+    preset = preset_for(preset_name, select, env)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "budget.json"
     results: dict = {}
@@ -173,14 +177,14 @@ def run(out: Path, preset_name: str = "full", select: str = "best") -> dict:
             num_chunks=budget // preset["eval_every"],
         )
         wall = time.perf_counter() - t0
-        _, network = cm.model(method, None if lo is None else lo[0])
+        _, network = cm.model(method, None if lo is None else lo[0], env)
         episodes = preset["episodes"]
         if method == "single":  # no rescoring: the single networks act through max-min
             flat, selected = chosen(result, preset["select"])
             scored = None
         else:
             flat, selected, scored = chosen_metrics(
-                result, trainer, cm.evaluation_params(method), preset["select"], episodes, hp
+                result, trainer, cm.evaluation_params(method, env), preset["select"], episodes, hp
             )
         paths = save_policies(
             result,
@@ -203,14 +207,16 @@ def run(out: Path, preset_name: str = "full", select: str = "best") -> dict:
     # networks train (their placeholders have the real values' shapes) --------------------------
     singles = results.setdefault("single", {})
     needed = single_budgets(preset)
-    single_trainer = cm.trainer("single", cm.learner_config(preset, max(needed)))
+    single_trainer = cm.trainer("single", cm.learner_config(preset, max(needed)), None, env)
     model, _ = cm.single_model()
     blank = zero_params(model)  # also the template of the single networks' checkpoints
     c = preset["correction"]
     full_trainers = {
-        "maxmin_correction": cm.trainer("maxmin_correction", cm.learner_config(preset, c), blank),
+        "maxmin_correction": cm.trainer(
+            "maxmin_correction", cm.learner_config(preset, c), blank, env
+        ),
         **{
-            m: cm.trainer(m, cm.learner_config(preset, max(preset["budgets"])))
+            m: cm.trainer(m, cm.learner_config(preset, max(preset["budgets"])), None, env)
             for m in ("dqn", "vdn")
         },
     }
@@ -236,7 +242,7 @@ def run(out: Path, preset_name: str = "full", select: str = "best") -> dict:
         name = f"maxmin@{b}"
         if name in results:
             continue
-        evaluate = evaluate or cm.decomposition_evaluator("min", preset["episodes"])
+        evaluate = evaluate or cm.decomposition_evaluator("min", preset["episodes"], env)
         t0 = time.perf_counter()
         lo = single_params(b)
         per_seed = []
@@ -352,8 +358,9 @@ def main(argv=None) -> None:
     parser.add_argument("--out", type=out_dir, required=True)
     parser.add_argument("--quick", action="store_true", help="the quick preset (minutes)")
     parser.add_argument("--select", choices=SELECTIONS, default="best", help=SELECT_HELP)
+    parser.add_argument("--env", choices=sorted(cw.ENVS), default=cw.DEFAULT_ENV, help=cw.ENV_HELP)
     args = parser.parse_args(argv)
-    payload = run(args.out, "quick" if args.quick else "full", args.select)
+    payload = run(args.out, "quick" if args.quick else "full", args.select, args.env)
     budgets = payload["settings"]["preset"]["budgets"]
     print(f"{'method':<22}" + "".join(f"{b // 1000:>9}k" for b in budgets))
     for method, c in payload["curves"].items():

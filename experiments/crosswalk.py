@@ -65,6 +65,7 @@ from experiments.training import (
 )
 
 CONFIGS = {"train": cw.train, "eval": cw.evaluation}
+ENV_FROM_CHECKPOINT = cw.ENV_HELP + "; with --checkpoint, by default the one it was trained in"
 
 
 def policy_names(params: cw.CrosswalkParams) -> list[str]:
@@ -99,7 +100,7 @@ def crossing_metrics(result: EvalResult, params: cw.CrosswalkParams) -> dict:
     }
 
 
-def baselines(episodes: int, out: Path, seed: int = 0) -> dict:
+def baselines(episodes: int, out: Path, seed: int = 0, env_name: str = cw.DEFAULT_ENV) -> dict:
     env = cw.Crosswalk()
     key = jax.random.key(seed)
     names = policy_names(cw.train())
@@ -110,7 +111,7 @@ def baselines(episodes: int, out: Path, seed: int = 0) -> dict:
     placeholders = (None,) * len(names)
     evaluators = {}
     for config, make_params in CONFIGS.items():
-        params = make_params()
+        params = make_params(env_name)
         policy = switch_policy(*(make_policy(name, params) for name in names))
         evaluators[config] = params, make_evaluator(env, params, policy, episodes, params.max_steps)
     jobs = [(p, config) for p in range(len(names)) for config in CONFIGS]
@@ -123,8 +124,9 @@ def baselines(episodes: int, out: Path, seed: int = 0) -> dict:
         "settings": {
             "episodes": episodes,
             "seed": seed,
-            "max_peds": cw.train().max_peds,
-            "max_steps": cw.train().max_steps,
+            "env": env_name,
+            "max_peds": cw.train(env_name).max_peds,
+            "max_steps": cw.train(env_name).max_steps,
             "rule_based": _controller_settings(),
             "wall_time_s": time.perf_counter() - t0,
             "machine": machine(),
@@ -202,8 +204,11 @@ def single(
     num_envs: int = 16,
     eval_every: int | None = None,
     select: str = "best",
+    env_name: str = cw.DEFAULT_ENV,
 ) -> dict:
-    """``eval_every``: samples between the in-program evaluations (None: the crosswalk
+    """``env_name``: the environment preset (``envs_jax.crosswalk.ENVS``).
+
+    ``eval_every``: samples between the in-program evaluations (None: the crosswalk
     configuration's 20000); it must divide ``budget``.
 
     ``select``: which network of each run is saved and reported. ``"best"`` (default): the one
@@ -214,11 +219,19 @@ def single(
     biased upwards by the choice. ``"final"``: the last one, scored by its in-program
     evaluation."""
     check_select(select)
-    train_params, eval_params = cw.single_pedestrian("train"), cw.single_pedestrian("eval")
+    train_params = cw.single_pedestrian("train", env_name)
+    eval_params = cw.single_pedestrian("eval", env_name)
     env, qmodel, network = network_for(train_params, dqn.CROSSWALK_HIDDEN["single"])
-    network = {**network, "method": "single"}  # so that `evaluate` and `render` reload it
+    # So that `evaluate` and `render` reload it, in its environment.
+    network = {**network, "method": "single", "env": env_name}
     every = {} if eval_every is None else {"eval_every": eval_every}
-    config = dqn.crosswalk_config(budget, num_envs=num_envs, keep_best=select == "best", **every)
+    config = dqn.crosswalk_config(
+        budget,
+        num_envs=num_envs,
+        keep_best=select == "best",
+        eval_max_steps=eval_params.max_steps,
+        **every,
+    )
     trainer = dqn.make_train(config, env, qmodel, train_params, eval_params)
     hp = dqn.CROSSWALK_HPARAMS["single"]
     run_seeds, hparams, settings = sweep.grid(hp, seeds)
@@ -238,7 +251,7 @@ def single(
             for k in ("crash", "success", "timeout")
         },
     }
-    env_note = {"env": "crosswalk single_pedestrian('train'), k = 4"}
+    env_note = {"env": f"crosswalk single_pedestrian('train', {env_name!r}), k = 4"}
     paths = save_policies(
         result,
         trainer,
@@ -334,15 +347,21 @@ def _seconds(value) -> str:
 
 
 def evaluate_checkpoint(
-    checkpoint: Path, episodes: int = 1000, fuse: str | None = None, seed: int = 0
+    checkpoint: Path,
+    episodes: int = 1000,
+    fuse: str | None = None,
+    seed: int = 0,
+    env_name: str | None = None,
 ) -> dict:
-    """A saved network's crossing metrics on its problem's evaluation configuration."""
+    """A saved network's crossing metrics on its problem's evaluation configuration, in the
+    environment it was trained in unless ``env_name`` says otherwise."""
     from experiments.crosswalk_methods import load_q
 
-    saved = load_q(checkpoint, fuse)
+    saved = load_q(checkpoint, fuse, env_name)
     act = lambda key, obs, theta=None: jnp.argmax(saved.q(obs)).astype(jnp.int32)
     run = make_evaluator(history_env(), saved.params, act, episodes, saved.params.max_steps)
-    return {"method": saved.method, **crossing_metrics(run(jax.random.key(seed)), saved.params)}
+    metrics = crossing_metrics(run(jax.random.key(seed)), saved.params)
+    return {"method": saved.method, "env": saved.env, **metrics}
 
 
 def render_episode(
@@ -352,32 +371,35 @@ def render_episode(
     seed: int = 0,
     checkpoint: Path | None = None,
     fuse: str | None = None,
+    env_name: str | None = None,
 ) -> dict:
     """One episode as a PNG strip and a GIF: a named baseline policy, or a saved network
     (``checkpoint``; a single-pedestrian network acts alone, or fused by ``fuse`` over the
-    ten slots of the full problem)."""
+    ten slots of the full problem). ``env_name``: the environment preset (default: ``paper``,
+    or the one a checkpoint was trained in)."""
     if checkpoint is None:
-        params = CONFIGS[config]()
+        env_name = env_name or cw.DEFAULT_ENV
+        params = CONFIGS[config](env_name)
         env = cw.Crosswalk()
         act = make_policy(policy, params)
         label = policy
     else:
         from experiments.crosswalk_methods import load_q
 
-        saved = load_q(checkpoint, fuse)
-        params = saved.params
+        saved = load_q(checkpoint, fuse, env_name)
+        params, env_name = saved.params, saved.env
         if config == "train":
             single = params.max_peds == 1
-            params = cw.single_pedestrian("train") if single else cw.train()
+            params = cw.single_pedestrian("train", env_name) if single else cw.train(env_name)
         env = history_env()
         act = lambda key, obs, theta=None: jnp.argmax(saved.q(obs)).astype(jnp.int32)
         label = Path(checkpoint).stem + (f"_{saved.method}" if fuse else "")
     episode = record_episode(jax.random.key(seed), env, params, act, params.max_steps)
     if checkpoint is not None:  # draw the crosswalk state inside the k-Markov wrapper
         episode = dataclasses.replace(episode, states=episode.states.inner)
-    title = f"{label}, {config} configuration, seed {seed}"
+    title = f"{label}, {env_name} {config} configuration, seed {seed}"
     out.mkdir(parents=True, exist_ok=True)
-    stem = out / f"episode_{label}_{config}_{seed}"
+    stem = out / f"episode_{label}_{env_name}_{config}_{seed}"
     fig = render.episode_strip(episode, params, frames=6, title=title)
     fig.savefig(stem.with_suffix(".png"), dpi=110)
     plt.close(fig)
@@ -389,6 +411,8 @@ def render_episode(
         "steps": episode.length,
         "outcome": outcome,
         "pedestrians": int(jnp.sum(episode.state(0).present)),
+        # Everyone who was on the scene at some point: the initial ones and the newcomers.
+        "appeared": int(np.sum(np.diff(np.asarray(episode.states.present, int), axis=0) > 0)),
     }
 
 
@@ -401,10 +425,12 @@ def main(argv=None) -> None:
     )
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("baselines", help="fixed-acceleration and rule-based policies")
+    p.add_argument("--env", choices=sorted(cw.ENVS), default=cw.DEFAULT_ENV, help=cw.ENV_HELP)
     p.add_argument("--episodes", type=positive_int, default=2000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=out_dir, required=True)
     p = sub.add_parser("render", help="PNG strip and GIF of one episode")
+    p.add_argument("--env", choices=sorted(cw.ENVS), default=None, help=ENV_FROM_CHECKPOINT)
     p.add_argument("--policy", default="rule_based", help="rule_based or accel_<a>, e.g. accel_-2")
     p.add_argument("--checkpoint", type=Path, default=None, help="a saved network instead")
     p.add_argument(
@@ -417,11 +443,13 @@ def main(argv=None) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=out_dir, required=True)
     p = sub.add_parser("evaluate", help="a saved network on the evaluation configuration")
+    p.add_argument("--env", choices=sorted(cw.ENVS), default=None, help=ENV_FROM_CHECKPOINT)
     p.add_argument("--checkpoint", type=Path, required=True)
     p.add_argument("--episodes", type=positive_int, default=1000)
     p.add_argument("--fuse", choices=("sum", "min"), default=None)
     p.add_argument("--seed", type=int, default=0)
     p = sub.add_parser("single", help="train the single-pedestrian network, several seeds")
+    p.add_argument("--env", choices=sorted(cw.ENVS), default=cw.DEFAULT_ENV, help=cw.ENV_HELP)
     p.add_argument("--seeds", type=positive_int, default=5)
     p.add_argument("--budget", type=positive_int, default=500_000, help="samples per run")
     p.add_argument("--num-envs", type=positive_int, default=16)
@@ -445,7 +473,13 @@ def main(argv=None) -> None:
     if args.command == "single":
         try:
             payload = single(
-                args.seeds, args.budget, args.out, args.num_envs, args.eval_every, args.select
+                args.seeds,
+                args.budget,
+                args.out,
+                args.num_envs,
+                args.eval_every,
+                args.select,
+                args.env,
             )
         except ValueError as err:  # invalid budget / eval_every / num_envs, before compiling
             parser.error(str(err))
@@ -462,16 +496,16 @@ def main(argv=None) -> None:
         print(f"wrote {args.out / 'single.json'}")
     elif args.command == "evaluate":
         try:
-            m = evaluate_checkpoint(args.checkpoint, args.episodes, args.fuse, args.seed)
+            m = evaluate_checkpoint(args.checkpoint, args.episodes, args.fuse, args.seed, args.env)
         except (FileNotFoundError, ValueError) as err:
             parser.error(str(err))
         print(
-            f"{m['method']}: crash {m['crash']:.3f} success {m['success']:.3f} timeout "
-            f"{m['timeout']:.3f} time to cross {_seconds(m['time_to_cross'])} s "
+            f"{m['method']} ({m['env']}): crash {m['crash']:.3f} success {m['success']:.3f} "
+            f"timeout {m['timeout']:.3f} time to cross {_seconds(m['time_to_cross'])} s "
             f"({m['episodes']} episodes)"
         )
     elif args.command == "baselines":
-        payload = baselines(args.episodes, args.out, args.seed)
+        payload = baselines(args.episodes, args.out, args.seed, args.env)
         print_table(payload)
         print(f"wrote {args.out / 'baselines.json'} ({payload['settings']['wall_time_s']:.0f} s)")
     else:
@@ -479,11 +513,14 @@ def main(argv=None) -> None:
             parser.error(f"unknown --policy {args.policy!r}: one of {policy_names(cw.train())}")
         try:
             info = render_episode(
-                args.policy, args.out, args.config, args.seed, args.checkpoint, args.fuse
+                args.policy, args.out, args.config, args.seed, args.checkpoint, args.fuse, args.env
             )
         except (FileNotFoundError, ValueError) as err:  # a missing or foreign checkpoint
             parser.error(str(err))
-        print(f"{info['outcome']} after {info['steps']} steps, {info['pedestrians']} pedestrians")
+        print(
+            f"{info['outcome']} after {info['steps']} steps, {info['pedestrians']} pedestrians "
+            f"at the start, {info['appeared']} appeared"
+        )
         print(f"wrote {info['png']} and {info['gif']}")
 
 

@@ -5,19 +5,24 @@
   problem; the local value of the decomposition.
 * ``maxsum`` / ``maxmin``: the decomposition, no training on the full problem: the single
   network applied to each slot's sub-observation, fused by sum / min.
-* ``maxsum_correction`` / ``maxmin_correction``: ``Q_lo + 0.1 * delta`` with ``Q_lo`` the
+* ``maxsum_correction`` / ``maxmin_correction``: ``Q_lo + w * delta`` with ``Q_lo`` the
   fused decomposition of a frozen single network and ``delta`` a 2 x 32 dueling network on the
-  whole history whose output layers start at zero (so training starts from the decomposition).
+  whole history. The paper's form by default (:class:`CorrectionSettings`: w = 1, the output
+  layer initialised randomly); ``w = 0.1`` and a zero output layer (training starts at the
+  decomposition's policy) were this project's earlier settings, from the 2019 scripts.
 * ``vdn``: a shared 64-32-32 network over the slots, mean-mixed, trained end to end.
 
-Every trained network is saved with ``method`` and ``network`` in its checkpoint config (and,
-for a correction, the path of its frozen single network), so :func:`load_q` rebuilds any of
-them from the file alone.
+Every function takes the environment preset ``env`` (``envs_jax.crosswalk.ENVS``; default
+``paper``). Every trained network is saved with ``method``, ``network`` and ``env`` in its
+checkpoint config (and, for a correction, the path of its frozen single network), so
+:func:`load_q` rebuilds any of them from the file alone; a checkpoint without ``env`` predates
+the presets and is ``released_2019``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +42,31 @@ from experiments.crosswalk import (
 )
 
 FUSIONS = {"maxsum": "sum", "maxmin": "min"}
-CORRECTION_WEIGHT = 0.1  # w of the released experiments
+LEGACY_ENV = "released_2019"  # the environment of a checkpoint that records none
+
+
+@dataclasses.dataclass(frozen=True)
+class CorrectionSettings:
+    """How a crosswalk correction is built: ``Q_lo + weight * delta``.
+
+    ``delta_init``: ``"random"`` (the paper: "as it is initialized randomly") or ``"zero"``
+    (output layer at zero, so training starts at the decomposition's policy).
+    """
+
+    weight: float = 1.0  # the paper's equation; the 2019 training script used 0.1
+    delta_init: str = "random"
+
+    def __post_init__(self):
+        if not (isinstance(self.weight, int | float) and math.isfinite(self.weight)):
+            raise ValueError(f"invalid weight={self.weight!r}: needs a finite number")
+        if self.weight <= 0:
+            raise ValueError(f"invalid weight={self.weight!r}: must be positive")
+        if self.delta_init not in ("random", "zero"):
+            raise ValueError(f"invalid delta_init={self.delta_init!r}: 'random' or 'zero'")
+
+
+PAPER_CORRECTION = CorrectionSettings()
+EARLIER_CORRECTION = CorrectionSettings(weight=0.1, delta_init="zero")
 OUTCOMES = ("crash", "success", "timeout")  # every episode ends in exactly one
 NUM_ENVS = 16
 TRAINED = ("dqn", "single", "maxsum_correction", "maxmin_correction", "vdn")
@@ -68,11 +97,16 @@ def q_lo(fuse: str):
     return value
 
 
-def model(method: str, lo_example: Any = None) -> tuple[QModel, dict]:
+def model(
+    method: str,
+    lo_example: Any = None,
+    env: str = cw.DEFAULT_ENV,
+    correction: CorrectionSettings = PAPER_CORRECTION,
+) -> tuple[QModel, dict]:
     """The Q-model a method trains (on the full crosswalk unless ``single``) and its
     description. A correction needs one single network's parameters as ``lo_example`` (the
     structure each run's own frozen network will have in ``HParams.q``)."""
-    params = cw.train()
+    params = cw.train(env)
     if method == "dqn":
         _, qmodel, network = network_for(params, dqn.CROSSWALK_HIDDEN["dqn"])
     elif method == "single":
@@ -83,16 +117,18 @@ def model(method: str, lo_example: Any = None) -> tuple[QModel, dict]:
         fuse = FUSIONS[method.removesuffix("_correction")]
         hidden = dqn.CROSSWALK_HIDDEN["correction"]
         obs = example_observation(params)
-        delta = mlp_qmodel(obs, len(params.accelerations), hidden, dueling=True, zero_head=True)
+        zero = correction.delta_init == "zero"
+        delta = mlp_qmodel(obs, len(params.accelerations), hidden, dueling=True, zero_head=zero)
         qmodel = corrections.corrected(
-            q_lo(fuse), delta, weight=CORRECTION_WEIGHT, lo_params=lo_example
+            q_lo(fuse), delta, weight=correction.weight, lo_params=lo_example
         )
         network = {
             "hidden": list(hidden),
             "dueling": True,
-            "zero_head": True,
+            "zero_head": zero,
+            "delta_init": correction.delta_init,
             "fuse": fuse,
-            "weight": CORRECTION_WEIGHT,
+            "weight": correction.weight,
             "history": HISTORY,
         }
     elif method == "vdn":
@@ -101,17 +137,31 @@ def model(method: str, lo_example: Any = None) -> tuple[QModel, dict]:
         network = {"hidden": list(vdn.VDN_HIDDEN), "dueling": False, "mix": "mean"}
     else:
         raise ValueError(f"unknown method {method!r}: one of {TRAINED}")
-    return qmodel, {**network, "method": method}
+    return qmodel, {**network, "method": method, "env": env}
 
 
-def trainer(method: str, config: dqn.DQNConfig, lo_example: Any = None) -> dqn.Trainer:
-    """The DQN program of a method: the single network on the one-pedestrian problem, every
-    other method on the full one; each evaluated in its evaluation configuration."""
-    qmodel, _ = model(method, lo_example)
+def problem(method: str, config: str, env: str = cw.DEFAULT_ENV, **overrides):
+    """The configuration ("train" or "eval") of a method's problem: one pedestrian slot for the
+    single network, the full crosswalk otherwise."""
     if method == "single":
-        train_p, eval_p = cw.single_pedestrian("train"), cw.single_pedestrian("eval")
-    else:
-        train_p, eval_p = cw.train(), cw.evaluation()
+        return cw.single_pedestrian(config, env, **overrides)
+    return {"train": cw.train, "eval": cw.evaluation}[config](env, **overrides)
+
+
+def trainer(
+    method: str,
+    config: dqn.DQNConfig,
+    lo_example: Any = None,
+    env: str = cw.DEFAULT_ENV,
+    correction: CorrectionSettings = PAPER_CORRECTION,
+    timeout_terminal: bool = False,
+) -> dqn.Trainer:
+    """The DQN program of a method: the single network on the one-pedestrian problem, every
+    other method on the full one; each evaluated in its evaluation configuration.
+    ``timeout_terminal``: learn the time-out as a termination (the metrics are the same)."""
+    qmodel, _ = model(method, lo_example, env, correction)
+    train_p = problem(method, "train", env, timeout_terminal=timeout_terminal)
+    eval_p = problem(method, "eval", env)
     return dqn.make_train(config, history_env(), qmodel, train_p, eval_p)
 
 
@@ -125,19 +175,27 @@ def learner_config(preset: dict, samples: int) -> dqn.DQNConfig:
         eval_every=preset["eval_every"],
         eval_episodes=preset["episodes"],
         keep_best=preset.get("select", "final") == "best",
+        # An evaluation episode ends at the environment's time-out: no longer rollouts.
+        eval_max_steps=cw.evaluation(preset.get("env", cw.DEFAULT_ENV)).max_steps,
         **preset["learner"],
     )
 
 
-def evaluation_params(method: str) -> cw.CrosswalkParams:
+def evaluation_params(method: str, env: str = cw.DEFAULT_ENV) -> cw.CrosswalkParams:
     """The evaluation configuration of a method's problem."""
-    return cw.single_pedestrian("eval") if method == "single" else cw.evaluation()
+    return problem(method, "eval", env)
 
 
-def hparams(fraction: float, eps_end: float, lo: Any = None, **kw) -> dqn.HParams:
+def hparams(
+    fraction: float,
+    eps_end: float,
+    lo: Any = None,
+    correction: CorrectionSettings = PAPER_CORRECTION,
+    **kw,
+) -> dqn.HParams:
     """The crosswalk hyperparameters (Adam 1e-4) with a given exploration schedule; ``lo``:
     the frozen single network a correction run corrects."""
-    q = None if lo is None else {"w": CORRECTION_WEIGHT, "lo": lo}
+    q = None if lo is None else {"w": correction.weight, "lo": lo}
     return dqn.HParams(lr=1e-4, exploration_fraction=fraction, eps_end=eps_end, q=q, **kw)
 
 
@@ -145,13 +203,13 @@ def hparams(fraction: float, eps_end: float, lo: Any = None, **kw) -> dqn.HParam
 # The decomposition: evaluated, never trained on the full problem
 
 
-def decomposition_evaluator(fuse: str, episodes: int, max_steps: int = 100):
+def decomposition_evaluator(fuse: str, episodes: int, env: str = cw.DEFAULT_ENV):
     """Compile once: ``run(key, single_params) -> crossing metrics`` of the fused policy on
     the evaluation configuration."""
     value = q_lo(fuse)
-    params = cw.evaluation()
+    params = cw.evaluation(env)
     policy = lambda key, obs, lo: jnp.argmax(value(obs, lo)).astype(jnp.int32)
-    run = make_evaluator(history_env(), params, policy, episodes, max_steps)
+    run = make_evaluator(history_env(), params, policy, episodes, params.max_steps)
     return lambda key, lo: crossing_metrics(run(key, lo), params)
 
 
@@ -166,13 +224,15 @@ class SavedPolicy:
     method: str
     q: Any  # one observation -> (4,) action values
     params: cw.CrosswalkParams  # the evaluation configuration of its problem
+    env: str  # the environment preset it was trained in
     config: dict  # the checkpoint's config (network, learner, run settings)
     weights: Any  # the network's parameter tree
 
 
-def load_q(path: Path | str, fuse: str | None = None) -> SavedPolicy:
+def load_q(path: Path | str, fuse: str | None = None, env: str | None = None) -> SavedPolicy:
     """Rebuild a saved crosswalk policy. A single-pedestrian network acts on the one-pedestrian
-    problem, or with ``fuse`` ("sum" / "min") as the decomposition on the full problem."""
+    problem, or with ``fuse`` ("sum" / "min") as the decomposition on the full problem.
+    ``env``: the environment it acts in; by default the one it was trained in."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no checkpoint at {path}")
@@ -181,22 +241,25 @@ def load_q(path: Path | str, fuse: str | None = None) -> SavedPolicy:
     method = network.get("method")
     if method not in TRAINED:
         raise ValueError(f"{path} is not a crosswalk policy of this project (method={method!r})")
+    trained_in = network.get("env", LEGACY_ENV)
+    env = trained_in if env is None else env
+    cw.env_facts(env)
     lo = None
     if method.endswith("_correction"):
         lo_path = path.parent / config["lo_checkpoint"]
         lo = load_q(lo_path).weights
-    qmodel, _ = model(method, lo)
+    qmodel, _ = model(method, lo, trained_in)
     params, _ = checkpoint.restore(path, jax.eval_shape(qmodel.init, jax.random.key(0)))
     hyper = None if lo is None else {"w": network["weight"], "lo": lo}
     q = jax.jit(lambda obs: qmodel.apply(params, obs, hyper))
-    problem = cw.evaluation()
+    acts_in = cw.evaluation(env)
     if method == "single":
         if fuse is None:
-            problem = cw.single_pedestrian("eval")
+            acts_in = cw.single_pedestrian("eval", env)
         else:
             value = q_lo(fuse)
             q = jax.jit(lambda obs: value(obs, params))
             method = {"sum": "maxsum", "min": "maxmin"}[fuse]
     elif fuse is not None:
         raise ValueError(f"--fuse applies to a single-pedestrian network, not to {method}")
-    return SavedPolicy(method=method, q=q, params=problem, config=config, weights=params)
+    return SavedPolicy(method=method, q=q, params=acts_in, env=env, config=config, weights=params)

@@ -23,6 +23,7 @@ The paper does not state how many configurations it sampled; the full preset sam
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import time
@@ -38,6 +39,7 @@ from tqdm import tqdm  # noqa: E402
 
 from dcjax import checkpoint, dqn, sweep  # noqa: E402
 from dcjax.networks import zero_params  # noqa: E402
+from envs_jax import crosswalk as cw  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
 from experiments.common import (  # noqa: E402
     command,
@@ -117,16 +119,19 @@ def sample_configs(k: int, seed: int = SEARCH_SEED) -> list[dict]:
     ]
 
 
-def preset_for(name: str, configs: int | None = None, select: str = "best") -> dict:
-    """A preset's settings, with the number of sampled schedules and which network of each
-    run is kept (``experiments.training.SELECTIONS``)."""
+def preset_for(
+    name: str, configs: int | None = None, select: str = "best", env: str = cw.DEFAULT_ENV
+) -> dict:
+    """A preset's settings, with the number of sampled schedules, which network of each run
+    is kept (``experiments.training.SELECTIONS``) and the environment preset."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}: one of {sorted(PRESETS)}")
     check_select(select)
+    cw.env_facts(env)
     preset = json.loads(json.dumps(PRESETS[name]))
     if configs is not None:
         preset["configs"] = configs
-    return {**preset, "select": select}
+    return {**preset, "select": select, "env": env}
 
 
 def _curve(metrics: dict, i: int) -> dict:
@@ -206,9 +211,13 @@ def summary(methods: dict) -> dict:
 
 @holds_out
 def run(
-    out: Path, preset_name: str = "full", configs: int | None = None, select: str = "best"
+    out: Path,
+    preset_name: str = "full",
+    configs: int | None = None,
+    select: str = "best",
+    env: str = cw.DEFAULT_ENV,
 ) -> dict:
-    preset = preset_for(preset_name, configs, select)
+    preset = preset_for(preset_name, configs, select, env)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "pareto.json"
     search = sample_configs(preset["configs"])
@@ -235,7 +244,8 @@ def run(
                 "search_seed": SEARCH_SEED,
                 "num_envs": preset.get("num_envs", cm.NUM_ENVS),
                 "evaluation": f"evaluation configuration, {preset['episodes']} episodes, greedy",
-                "correction_weight": cm.CORRECTION_WEIGHT,
+                "env": env,
+                "correction": dataclasses.asdict(cm.PAPER_CORRECTION),
                 "machine": machine(),
             },
         }
@@ -254,7 +264,7 @@ def run(
         "dqn": preset["dqn"],
     }
     trainers = {
-        m: cm.trainer(m, cm.learner_config(preset, n), blank if "correction" in m else None)
+        m: cm.trainer(m, cm.learner_config(preset, n), blank if "correction" in m else None, env)
         for m, n in samples_of.items()
     }
 
@@ -287,9 +297,10 @@ def run(
             trainer, seeds, hp, settings, out, f"pareto_{method}", resume_state=False, mode="vmap"
         )
         wall = time.perf_counter() - t0
-        _, network = cm.model(method, None if lo is None else lo[0])
+        _, network = cm.model(method, None if lo is None else lo[0], env)
+        eval_params = cm.evaluation_params(method, env)
         flat, selected, scored = chosen_metrics(
-            result, trainer, cm.evaluation_params(method), preset["select"], preset["episodes"], hp
+            result, trainer, eval_params, preset["select"], preset["episodes"], hp
         )
         extra = with_selected(extra, selected, len(seeds))
         paths = save_policies(
@@ -327,7 +338,7 @@ def run(
         if method in methods:
             continue
         t0 = time.perf_counter()
-        evaluate = cm.decomposition_evaluator(cm.FUSIONS[method], preset["episodes"])
+        evaluate = cm.decomposition_evaluator(cm.FUSIONS[method], preset["episodes"], env)
         runs = []
         for k in tqdm(seeds, desc=f"pareto_{method}"):
             metrics = evaluate(jax.random.fold_in(key, 100 * j + k), lo[k])
@@ -433,8 +444,9 @@ def main(argv=None) -> None:
     parser.add_argument("--quick", action="store_true", help="the quick preset (minutes)")
     parser.add_argument("--configs", type=positive_int, default=None, help="sampled schedules")
     parser.add_argument("--select", choices=SELECTIONS, default="best", help=SELECT_HELP)
+    parser.add_argument("--env", choices=sorted(cw.ENVS), default=cw.DEFAULT_ENV, help=cw.ENV_HELP)
     args = parser.parse_args(argv)
-    payload = run(args.out, "quick" if args.quick else "full", args.configs, args.select)
+    payload = run(args.out, "quick" if args.quick else "full", args.configs, args.select, args.env)
     print_summary(payload)
     print(f"wrote {args.out / 'pareto.json'} and {args.out / 'pareto.png'}")
 

@@ -7,9 +7,11 @@ score, the sum over seasons of the mean individual reward):
 * max-sum: every boat acts by the single-boat network on its own region (trained on the local
   problem with 100k samples); no training on the 10-boat problem;
 * max-sum with correction: per-boat corrections ``Q_single(s_i, a_i) + delta_i(s, a_i)`` on the
-  frozen single network of the same seed, 60k more samples, individual rewards; as the paper
-  (no regulariser) and with ``lambda * mean(delta^2)``, lambda = ``REGULARIZATION`` (chosen on
-  held-out seeds by ``select_regularization``);
+  frozen single network of the same seed, 60k more samples, trained on the global reward (the
+  sum over boats, decomposed DQN's signal; :class:`CorrectionSettings` has the other levels)
+  with randomly initialised output layers; as the paper (no regulariser) and with
+  ``lambda * mean(delta^2)``, lambda = ``REGULARIZATION`` (chosen on held-out seeds by
+  ``select_regularization``);
 * decomposed DQN: one network per boat on the full state, the global reward, 160k samples;
 * VDN for the boats (beyond the paper): a shared per-boat network, team value = mean, 160k;
 * a correction on the DP Q-table of the local problem (a model-based prior), 60k samples,
@@ -96,10 +98,10 @@ DP_GRID = 1000  # stock levels of the DP oracle (spec/fisheries.md)
 NUM_ENVS = 16
 LEARNED = ("max_sum", "max_sum_correction", "decomposed_dqn", "vdn", "dp_correction")  # prefixes
 # lambda of the regularised corrections (lambda * mean(delta^2), spec/algorithms.md): chosen by
-# ``select_regularization`` on held-out seeds (never the figure's), see
-# docs/fisheries_regularization.json. Unregularised, the per-boat corrections trained on
-# individual rewards drift to heavier fishing while they train and lose score (README, F1).
-REGULARIZATION = 0.1
+# ``select_regularization`` on held-out seeds (never the figure's) under the default
+# corrections (global_sum, random init, best snapshots): the best mean, see
+# docs/fisheries_regularization_global_sum.json.
+REGULARIZATION = 0.03
 SELECTION_SEEDS = (100, 101, 102, 103, 104)
 LAMBDAS = (0.0, 0.01, 0.03, 0.1, 0.3, 1.0)
 CORRECTED_SINGLE = ("max_sum_correction", "max_sum_correction_reg")  # lambda 0, REGULARIZATION
@@ -110,6 +112,37 @@ CORRECTIONS = {
     "dp_correction": (1, 0.0),
     "dp_correction_reg": (1, REGULARIZATION),
 }
+
+
+@dataclasses.dataclass(frozen=True)
+class CorrectionSettings:
+    """How the per-boat corrections are trained.
+
+    ``reward``: ``"global_sum"`` (every boat on the sum of the individual rewards, decomposed
+    DQN's signal: "a decomposed version of Algorithm 1"), ``"global_mean"`` (the same on one
+    boat's scale, Q_single's) or ``"individual"`` (boat i on its own reward, this project's
+    earlier choice). ``delta_init``: ``"random"`` (the paper) or ``"zero"`` (output layers at
+    zero: training starts at the max-sum policy).
+    """
+
+    reward: str = "global_sum"
+    delta_init: str = "random"
+
+    def __post_init__(self):
+        if self.reward not in REWARDS:
+            raise ValueError(f"invalid reward={self.reward!r}: one of {sorted(REWARDS)}")
+        if self.delta_init not in ("random", "zero"):
+            raise ValueError(f"invalid delta_init={self.delta_init!r}: 'random' or 'zero'")
+
+    def train_env(self, env):
+        """The environment the corrections learn in (their evaluation is on ``env``)."""
+        reduce = REWARDS[self.reward]
+        return env if reduce is None else GlobalReward(env, reduce)
+
+
+REWARDS = {"global_sum": "sum", "global_mean": "mean", "individual": None}
+PAPER_CORRECTION = CorrectionSettings()
+EARLIER_CORRECTION = CorrectionSettings(reward="individual", delta_init="zero")
 
 
 def _summary(scores, samples, wall, optimum) -> dict:
@@ -179,6 +212,12 @@ def per_boat_single_q(single_q):
     return q
 
 
+def delta_network(obs0, n: int, n_actions: int, correction: CorrectionSettings):
+    """The per-boat correction networks ``delta_i(s, .)`` (the full state in, 4 values out)."""
+    zero = correction.delta_init == "zero"
+    return per_agent_qmodel(obs0, n, n_actions, dqn.FISHERIES_HIDDEN, zero_head=zero)
+
+
 def swept_correction(q_lo, delta_net, lo_example=None):
     """Per-boat corrections ``Q_lo(s_i, a_i) + delta_i(s, a_i)`` (w = 1) with the regulariser
     ``lambda * mean(delta^2)``, whose lambda is each run's own (``correction_hparams``; the 1.0
@@ -202,15 +241,20 @@ def figure(
     seeds: int | None = None,
     preset_name: str | None = None,
     select: str = "best",
+    correction: CorrectionSettings = PAPER_CORRECTION,
 ) -> dict:
     """Run (or resume) F1; ``preset_name`` ("full", "quick", "tiny") overrides ``quick``.
     ``select``: which network of each learned run is kept, saved and scored
-    (``experiments.training.SELECTIONS``)."""
+    (``experiments.training.SELECTIONS``). ``correction``: how the corrections train."""
     preset_name = preset_name or ("quick" if quick else "full")
     if preset_name not in PRESETS:
         raise ValueError(f"unknown preset {preset_name!r}: one of {sorted(PRESETS)}")
     check_select(select)
-    preset = {**PRESETS[preset_name], "select": select}
+    preset = {
+        **PRESETS[preset_name],
+        "select": select,
+        "correction": dataclasses.asdict(correction),
+    }
     if seeds is not None:
         preset["seeds"] = seeds
     path = out / "fisheries.json"
@@ -262,10 +306,9 @@ def figure(
     blank = zero_params(single_q)  # where a run or policy has no single network
 
     # -- the learned methods on the 10-boat problem: three programs -------------------------
-    # Per-boat networks on the full state: decomposed DQN's Q, and the corrections' delta
-    # (whose output layers start at zero, so a correction starts from its low-fidelity policy).
+    # Per-boat networks on the full state: decomposed DQN's Q, and the corrections' delta.
     per_boat = per_agent_qmodel(obs0, n, n_actions, dqn.FISHERIES_HIDDEN)
-    delta_net = per_agent_qmodel(obs0, n, n_actions, dqn.FISHERIES_HIDDEN, zero_head=True)
+    delta_net = delta_network(obs0, n, n_actions, correction)
     correction_cfg = config_for(preset, preset["correction"], num_envs)
     dqn_cfg = config_for(preset, preset["dqn"], num_envs)
     # The corrections: of each seed's own frozen single network (max-sum prior) and of the DP
@@ -299,7 +342,9 @@ def figure(
     single_wall = 0.0
     programs = {  # name -> (trainer, variants(single params))
         "corrections": (
-            dqn.make_train(correction_cfg, env, corrected, params),
+            dqn.make_train(
+                correction_cfg, correction.train_env(env), corrected, params, eval_env=env
+            ),
             correction_variants,
         ),
         "decomposed_dqn": (
@@ -422,6 +467,7 @@ def select_regularization(
     seeds: tuple[int, ...] = SELECTION_SEEDS,
     lambdas: tuple[float, ...] = LAMBDAS,
     select: str = "best",
+    correction: CorrectionSettings = PAPER_CORRECTION,
 ) -> dict:
     """Choose lambda of the regularised max-sum correction on held-out seeds.
 
@@ -447,13 +493,11 @@ def select_regularization(
     single_q, _, single_params, _ = single_networks(preset, num_envs, seeds, out, "lambda_single")
     env, params = Fisheries(), multi_boat()
     obs0, _ = env.reset(jax.random.key(0), params)
-    delta_net = per_agent_qmodel(
-        obs0, params.n_boats, len(params.actions), dqn.FISHERIES_HIDDEN, zero_head=True
-    )
+    delta_net = delta_network(obs0, params.n_boats, len(params.actions), correction)
     corrected = swept_correction(per_boat_single_q(single_q), delta_net, single_params[0])
     every = {"final": {"eval_every": preset["correction"]}, "best": {}}[select]
     cfg = config_for({**preset, **every}, preset["correction"], num_envs)
-    trainer = dqn.make_train(cfg, env, corrected, params)
+    trainer = dqn.make_train(cfg, correction.train_env(env), corrected, params, eval_env=env)
     runs = [(lam, i) for lam in lambdas for i in range(len(seeds))]
     hp = sweep.stack([correction_hparams(lam, single_params[i]) for lam, i in runs])
     settings = [{"lam": lam, "seed": seeds[i]} for lam, i in runs]
@@ -486,7 +530,8 @@ def select_regularization(
             "preset": preset_name,
             "seeds": seeds,
             "lambdas": list(lambdas),
-            "method": "max-sum correction, individual rewards, w = 1, greedy evaluation",
+            "method": "max-sum correction, w = 1, greedy evaluation",
+            "correction": dataclasses.asdict(correction),
             "select": select,
             "wall_time_s": time.perf_counter() - t0,
             "machine": machine(),

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import jax
 
+from envs_jax import crosswalk as cw
 from experiments import budget, crosswalk_curves, crosswalk_pareto, fisheries_f1, policy_slices
 from experiments import crosswalk_methods as cm
 from experiments.common import (
@@ -68,27 +69,30 @@ def run(
     configs: int | None = None,
     compile_cache: Path | None | bool = True,
     select: str = "best",
+    env: str = cw.DEFAULT_ENV,
 ) -> Path:
     """Run (or resume) F1-F5 into ``out`` and write the report. ``compile_cache``: True for
     ``out/jax_cache``, a folder, or False. ``select``: which network of every trained run is
-    kept, saved and scored (``experiments.training.SELECTIONS``)."""
+    kept, saved and scored (``experiments.training.SELECTIONS``). ``env``: the crosswalk
+    environment preset of F2-F5 (``envs_jax.crosswalk.ENVS``)."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}: one of {PRESETS}")
     check_select(select)
+    cw.env_facts(env)
     out.mkdir(parents=True, exist_ok=True)
     if compile_cache:
         enable_compile_cache(out / "jax_cache" if compile_cache is True else Path(compile_cache))
     log_path = out / "reproduce.json"
     log = json.loads(log_path.read_text()) if log_path.exists() else {}
-    settings = {"preset": preset, "configs": configs, "select": select}
+    settings = {"preset": preset, "configs": configs, "select": select, "env": env}
     if any(log.get(k) != v for k, v in settings.items()):
         log = {**settings, "stages": {}}
     jobs = {
         "f1": lambda: fisheries_f1.figure(out, preset_name=preset, select=select),
-        "f2": lambda: crosswalk_pareto.run(out, preset, configs, select),
+        "f2": lambda: crosswalk_pareto.run(out, preset, configs, select, env),
         "f3": lambda: crosswalk_curves.run(out),
         "f4": lambda: policy_slices.run(out),
-        "f5": lambda: budget.run(out, preset, select),
+        "f5": lambda: budget.run(out, preset, select, env),
     }
     for stage in STAGES:
         entry = log["stages"].setdefault(stage, {"wall_time_s": 0.0, "done": False})
@@ -425,11 +429,12 @@ def main(argv=None) -> None:
     parser.add_argument(
         "--no-compile-cache", action="store_true", help="do not keep compiled programs"
     )
+    parser.add_argument("--env", choices=sorted(cw.ENVS), default=cw.DEFAULT_ENV, help=cw.ENV_HELP)
     args = parser.parse_args(argv)
     preset = args.preset or ("quick" if args.quick else "full")
     t0 = time.perf_counter()
     cache = False if args.no_compile_cache else (args.compile_cache or True)
-    report = run(args.out, preset, args.configs, cache, args.select)
+    report = run(args.out, preset, args.configs, cache, args.select, args.env)
     print(f"wrote {report} ({time.perf_counter() - t0:.0f} s in this invocation)")
 
 

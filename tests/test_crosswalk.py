@@ -16,10 +16,11 @@ from envs_jax.wrappers import EpisodeStatistics, HistoryState, KMarkov
 
 ENV = cw.Crosswalk()
 OBSTACLE = (15.0, 21.5, -4.5, -1.5)
-QUIET = dict(ped_speed_noise=0.0, pos_noise=0.0, vel_noise=0.0)  # deterministic dynamics
+# Deterministic dynamics: no speed or sensor noise, and no appearances (p_birth = 0).
+QUIET = dict(ped_speed_noise=0.0, pos_noise=0.0, vel_noise=0.0, p_birth=0.0)
 
 
-def make_state(ego_x, ego_v, peds, t=0):
+def make_state(ego_x, ego_v, peds, t=0, no_ped=False):
     """peds: list of (x, y, v) for present pedestrians, or None for an absent slot."""
     filled = [p if p is not None else (0.0, 0.0, 0.0) for p in peds]
     arr = np.asarray(filled, np.float32).reshape(len(peds), 3)
@@ -31,6 +32,7 @@ def make_state(ego_x, ego_v, peds, t=0):
         ped_v=jnp.asarray(arr[:, 2]),
         present=jnp.asarray([p is not None for p in peds]),
         t=jnp.int32(t),
+        no_ped=jnp.bool_(no_ped),
     )
 
 
@@ -179,21 +181,43 @@ def test_pedestrian_speed_noise_takes_three_values():
     np.testing.assert_allclose(counts / counts.sum(), 1 / 3, atol=0.01)
 
 
-def test_appearing_pedestrians_enter_at_the_start_of_the_crosswalk():
-    params = cw.train(max_peds=4, appear_prob=1.0, no_ped_prob=1.0)
-    _, state = ENV.reset(jax.random.key(0), params)
-    assert not np.any(np.asarray(state.present))
-    _, s, *_ = ENV.step(jax.random.key(1), state, 2, params)
-    assert np.all(np.asarray(s.present))
-    np.testing.assert_array_equal(np.asarray(s.ped_y), -5.0)
-    assert np.all((np.asarray(s.ped_x) >= 23.0) & (np.asarray(s.ped_x) <= 27.5))
-    # Off by default: absent slots stay absent.
-    _, s, *_ = ENV.step(jax.random.key(1), state, 2, cw.train(max_peds=4, no_ped_prob=1.0))
+def test_appearances_take_the_slot_above_the_highest_occupied_one():
+    params = cw.train(max_peds=4, p_birth=1.0, **{k: 0.0 for k in ("ped_speed_noise",)})
+    # Slot 1 occupied, slot 0 vacated: the newcomer takes slot 2, at the start of the crosswalk,
+    # and moves in the same step (speed uniform on (0, 2), 0.5 s).
+    state = make_state(5.0, 6.0, [None, (25.0, 0.0, 1.0), None, None])
+    _, s, *_ = step(params, state, 2)
+    assert np.asarray(s.present).tolist() == [False, True, True, False]
+    assert -5.0 <= float(s.ped_y[2]) <= -4.0 and 23.0 <= float(s.ped_x[2]) <= 27.5
+    # The top slot occupied: nobody appears, even below it.
+    state = make_state(5.0, 6.0, [None, None, None, (25.0, 0.0, 1.0)])
+    _, s, *_ = step(params, state, 2)
+    assert np.asarray(s.present).tolist() == [False, False, False, True]
+    # A no-pedestrian episode stays empty; another empty scene gets its first one in slot 0.
+    empty = make_state(5.0, 6.0, [None] * 4, no_ped=True)
+    _, s, *_ = step(params, empty, 2)
     assert not np.any(np.asarray(s.present))
+    _, s, *_ = step(params, empty.replace(no_ped=jnp.bool_(False)), 2)
+    assert np.asarray(s.present).tolist() == [True, False, False, False]
+    # released_2019: no appearances whatever p_birth.
+    _, s, *_ = step(cw.train("released_2019", max_peds=4, p_birth=1.0), state, 2)
+    assert np.asarray(s.present).tolist() == [False, False, False, True]
 
 
-def test_reset_distribution():
-    params = cw.train()
+def test_environment_presets_and_the_time_out_as_a_termination():
+    assert (cw.train().max_steps, cw.train("released_2019").max_steps) == (40, 100)
+    assert cw.evaluation().appearances and not cw.evaluation("released_2019").appearances
+    with pytest.raises(ValueError, match="env="):
+        cw.train("paper_2020")
+    params = cw.train(max_peds=1, timeout_terminal=True, **QUIET)
+    _, s, reward, terminated, truncated, info = step(params, make_state(5.0, 0.0, [None], 39), 0)
+    assert bool(info["timeout"]) and bool(terminated) and not bool(truncated)
+    assert float(reward) == 0.0 and not bool(info["crash"] | info["success"])
+
+
+@pytest.mark.parametrize("env", ["paper", "released_2019"])
+def test_reset_distribution(env):
+    params = cw.train(env)
     keys = jax.random.split(jax.random.key(0), 20000)
     _, s = jax.jit(jax.vmap(ENV.reset, in_axes=(0, None)))(keys, params)
     present = np.asarray(s.present)
@@ -201,6 +225,9 @@ def test_reset_distribution():
     # P(no pedestrian) = 0.3 + 0.7 * 0.7^10
     assert empty.mean() == pytest.approx(0.3 + 0.7 * 0.7**10, abs=0.012)
     assert present[~empty].mean() == pytest.approx(0.3 / (1 - 0.7**10), abs=0.01)
+    # paper: the m initial pedestrians fill slots 0..m-1; released_2019: any slots.
+    prefix = np.all(present == (np.arange(10) < present.sum(axis=1, keepdims=True)), axis=1)
+    assert prefix.all() if env == "paper" else prefix[~empty].mean() < 0.1
     y = np.asarray(s.ped_y)[present]
     assert set(np.unique(y).tolist()) == set(range(-5, 6))
     v0 = np.asarray(s.ego_v)
@@ -361,7 +388,8 @@ def test_same_key_same_episode_and_vmap_equals_loop():
         (dict(pos_noise=-0.1), "pos_noise"),
         (dict(no_ped_prob=1.5), "no_ped_prob"),
         (dict(p_birth=-0.1), "p_birth"),
-        (dict(appear_prob=2.0), "appear_prob"),
+        (dict(appearances=1), "appearances"),
+        (dict(timeout_terminal="yes"), "timeout_terminal"),
         (dict(max_steps=0), "max_steps"),
         (dict(max_steps=10.5), "max_steps"),
         (dict(discount=0.0), "discount"),
@@ -383,7 +411,7 @@ def test_presets():
     assert (tr.substeps, ev.substeps) == (1, 5)
     assert (tr.ped_speed_noise, ev.ped_speed_noise) == (1.0, 0.5)
     assert (tr.no_ped_prob, ev.no_ped_prob) == (0.3, 0.1)
-    assert tr.max_peds == ev.max_peds == 10 and tr.max_steps == ev.max_steps == 100
+    assert tr.max_peds == ev.max_peds == 10 and tr.max_steps == ev.max_steps == 40
     assert cw.single_pedestrian("eval").max_peds == 1
     assert cw.single_pedestrian("eval").substeps == 5
     with pytest.raises(ValueError, match="config="):
@@ -421,22 +449,40 @@ def test_rule_based_controller(ego_x, ego_v, ped_y, expected):
 class ReferenceCrosswalk:
     """shared/spec/crosswalk.md written as plainly as possible, slot by slot."""
 
-    def __init__(self, config: str, seed: int):
+    def __init__(self, config: str, seed: int, env: str = "paper", slots: int = 10):
         self.rng = np.random.default_rng(seed)
         self.dt = 0.5 if config == "train" else 0.1
         self.noise = 1.0 if config == "train" else 0.5
         self.no_ped = 0.3 if config == "train" else 0.1
+        self.appearances = env == "paper"
+        self.max_steps = 40 if env == "paper" else 100
+        self.slots = slots
+
+    def new_pedestrian(self, y):
+        return [self.rng.uniform(23.0, 27.5), y, self.rng.uniform(0.0, 2.0)]
 
     def reset(self):
         rng = self.rng
         self.x, self.v, self.t = 5.0, rng.uniform(6.0, 8.0), 0
-        self.peds = []
-        empty_scene = rng.random() < self.no_ped
-        for _ in range(10):
-            born = rng.random() < 0.3
-            ped = [rng.uniform(23.0, 27.5), float(rng.integers(-5, 6)), rng.uniform(0.0, 2.0)]
-            self.peds.append(ped if born and not empty_scene else None)
+        self.peds = [None] * self.slots
+        self.empty_scene = rng.random() < self.no_ped
+        if self.empty_scene:
+            return self.observe()
+        if self.appearances:  # m ~ Binomial(slots, 0.3) pedestrians in slots 0..m-1
+            for i in range(rng.binomial(self.slots, 0.3)):
+                self.peds[i] = self.new_pedestrian(float(rng.integers(-5, 6)))
+        else:  # each slot on its own
+            for i in range(self.slots):
+                if rng.random() < 0.3:
+                    self.peds[i] = self.new_pedestrian(float(rng.integers(-5, 6)))
         return self.observe()
+
+    def appear(self):
+        """The 2018 simulator: a newcomer's id is the highest id in the scene plus one."""
+        occupied = [i for i, p in enumerate(self.peds) if p is not None]
+        top = max(occupied, default=-1)
+        if not self.empty_scene and top < self.slots - 1 and self.rng.random() < 0.3:
+            self.peds[top + 1] = self.new_pedestrian(-5.0)
 
     @staticmethod
     def _segments_cross(p1, p2, q1, q2) -> bool:
@@ -472,6 +518,8 @@ class ReferenceCrosswalk:
     def step(self, action):
         accel = (-4.0, -2.0, 0.0, 2.0)[action]
         dt = self.dt
+        if self.appearances:
+            self.appear()
         for _ in range(round(0.5 / dt)):
             self.x = max(self.x, self.x + self.v * dt + accel * dt * dt / 2)
             self.v = min(max(self.v + accel * dt, 0.0), 8.0)
@@ -492,7 +540,7 @@ class ReferenceCrosswalk:
                 self.t += 1
                 return "success"
         self.t += 1
-        return "timeout" if self.t >= 100 else None
+        return "timeout" if self.t >= self.max_steps else None
 
 
 def reference_rule(obs) -> int:
@@ -507,9 +555,9 @@ def reference_rule(obs) -> int:
     return 1 if (x < 20.5 and v > 3.0) else 3
 
 
-def run_reference(config, policy, episodes, seed):
+def run_reference(config, policy, episodes, seed, env_name="paper"):
     """``policy``: a fixed action index, or a function of the observation."""
-    env = ReferenceCrosswalk(config, seed)
+    env = ReferenceCrosswalk(config, seed, env_name)
     sees = callable(policy)
     outcomes, lengths = [], []
     for _ in range(episodes):
@@ -534,10 +582,11 @@ def _two_sample_close(a, b, z=4.0):
     return abs(np.mean(a) - np.mean(b)) <= z * se + 1e-9, (np.mean(a), np.mean(b), se)
 
 
+@pytest.mark.parametrize("env_name", ["paper", "released_2019"])
 @pytest.mark.parametrize("config", ["train", "eval"])
 @pytest.mark.parametrize("policy_name", ["accel_0", "accel_2", "rule_based"])
-def test_statistically_equal_to_the_numpy_reference(config, policy_name):
-    params = cw.train() if config == "train" else cw.evaluation()
+def test_statistically_equal_to_the_numpy_reference(env_name, config, policy_name):
+    params = cw.train(env_name) if config == "train" else cw.evaluation(env_name)
     if policy_name == "rule_based":
         controller = cw.RuleBasedController()
         policy, theta = (lambda key, obs, theta: controller(obs, params)), None
@@ -546,8 +595,10 @@ def test_statistically_equal_to_the_numpy_reference(config, policy_name):
         index = {"accel_0": 2, "accel_2": 3}[policy_name]
         policy, theta = fixed_or_random_policy(ENV.action_space(params)), index
         ref_policy, ref_episodes = index, 5000
-    jax_res = make_evaluator(ENV, params, policy, 20000, 100)(jax.random.key(11), theta)
-    ref_outcomes, ref_lengths = run_reference(config, ref_policy, ref_episodes, seed=5)
+    jax_res = make_evaluator(ENV, params, policy, 20000, params.max_steps)(
+        jax.random.key(11), theta
+    )
+    ref_outcomes, ref_lengths = run_reference(config, ref_policy, ref_episodes, 5, env_name)
     for flag in ("crash", "success", "timeout"):
         ok, detail = _two_sample_close(
             jax_res.flags[flag].astype(float), (ref_outcomes == flag).astype(float)
@@ -559,3 +610,127 @@ def test_statistically_equal_to_the_numpy_reference(config, policy_name):
             jax_res.lengths[jax_res.flags[flag]] * 0.5, ref_lengths[ref_outcomes == flag] * 0.5
         )
         assert ok, (f"time of {flag}", detail)
+
+
+# --------------------------------------------------------------------------------------------
+# Appearances against the reference: who is in which slot over a whole 40-step episode
+
+SLOTS = 3  # few slots, so that the top one is often occupied and every rule of the model acts
+
+
+def jax_occupancy(params, episodes, seed=0):
+    """(episodes, 40, SLOTS) present and y of a braking car's episodes (it never reaches the
+    crosswalk, so every episode lasts the full 40 steps and sees every appearance)."""
+
+    def episode(key):
+        _, state = ENV.reset(jax.random.fold_in(key, 0), params)
+
+        def body(s, t):
+            _, s, _, terminated, _, _ = ENV.step(jax.random.fold_in(key, t + 1), s, 0, params)
+            return s, (s.present, s.ped_y, terminated, s.no_ped)
+
+        return jax.lax.scan(body, state, jnp.arange(params.max_steps))[1]
+
+    run = jax.jit(jax.vmap(episode))  # a fresh trace: a patched model is traced anew
+    present, y, terminated, no_ped = map(
+        np.asarray, run(jax.random.split(jax.random.key(seed), episodes))
+    )
+    assert not terminated.any()
+    return present, y, no_ped[:, 0]
+
+
+def reference_occupancy(episodes, seed=1):
+    env = ReferenceCrosswalk("train", seed, "paper", SLOTS)
+    present = np.zeros((episodes, 40, SLOTS), bool)
+    y = np.zeros((episodes, 40, SLOTS))
+    for e in range(episodes):
+        env.reset()
+        for t in range(40):
+            assert env.step(0) in (None, "timeout")
+            for i, ped in enumerate(env.peds):
+                present[e, t, i] = ped is not None
+                y[e, t, i] = ped[1] if ped is not None else 0.0
+    return present, y
+
+
+def occupancy_statistics(present, y):
+    """Per slot: the share of steps it is occupied, the mean y of its pedestrian, and the share
+    of entries into it (absent -> present); the share of episodes that never see anyone."""
+    entries = present[:, 1:] & ~present[:, :-1]
+    stats = {}
+    for i in range(SLOTS):
+        stats[f"occupied_{i}"] = present[:, :, i].reshape(-1).astype(float)
+        stats[f"y_{i}"] = y[:, :, i][present[:, :, i]]
+        stats[f"entries_{i}"] = entries[:, :, i].reshape(-1).astype(float)
+    stats["never_anyone"] = (~present.any(axis=(1, 2))).astype(float)
+    return stats
+
+
+def occupancy_differences(params) -> list:
+    """The statistics on which the JAX model and the NumPy reference disagree."""
+    got = occupancy_statistics(*jax_occupancy(params, 8000)[:2])
+    want = occupancy_statistics(*reference_occupancy(3000))
+    return [
+        (name, detail)
+        for name in want
+        for ok, detail in [_two_sample_close(got[name], want[name])]
+        if not ok
+    ]
+
+
+def test_appearances_statistically_equal_to_the_numpy_reference():
+    params = cw.train(max_peds=SLOTS)
+    assert occupancy_differences(params) == []
+    present, _, no_ped = jax_occupancy(params, 2000)
+    assert no_ped.any() and not present[no_ped].any()  # nobody in a no-pedestrian episode
+
+
+APPEAR = cw.appear  # the model's own rule, for the mutants that change one thing of it
+
+
+def _mutant_wrong_probability(u, *args):
+    return APPEAR(u.at[0].multiply(0.3 / 0.25), *args)  # appears with probability 0.25
+
+
+def _mutant_lowest_free_slot(u, ped_x, ped_y, ped_v, present, no_ped, params):
+    first_free = jnp.argmin(present)  # the lowest empty slot instead of above the highest
+    new = ~no_ped & ~jnp.all(present) & (u[0] < params.p_birth)
+    new = new & (jnp.arange(params.max_peds) == first_free)
+    x_lo, x_hi = params.ped_x
+    return (
+        jnp.where(new, x_lo + (x_hi - x_lo) * u[1], ped_x),
+        jnp.where(new, jnp.float32(params.ped_y[0]), ped_y),
+        jnp.where(new, params.ped_start_v_max * u[2], ped_v),
+        present | new,
+    )
+
+
+def _mutant_top_slot_replaced(u, ped_x, ped_y, ped_v, present, no_ped, params):
+    n = params.max_peds
+    top = jnp.minimum(jnp.max(jnp.where(present, jnp.arange(n), -1)) + 1, n - 1)
+    new = ~no_ped & (u[0] < params.p_birth) & (jnp.arange(n) == top)  # even when occupied
+    x_lo, x_hi = params.ped_x
+    return (
+        jnp.where(new, x_lo + (x_hi - x_lo) * u[1], ped_x),
+        jnp.where(new, jnp.float32(params.ped_y[0]), ped_y),
+        jnp.where(new, params.ped_start_v_max * u[2], ped_v),
+        present | new,
+    )
+
+
+def _mutant_ignores_no_ped(u, ped_x, ped_y, ped_v, present, no_ped, params):
+    return APPEAR(u, ped_x, ped_y, ped_v, present, jnp.bool_(False), params)
+
+
+@pytest.mark.parametrize(
+    "mutant",
+    [
+        _mutant_wrong_probability,
+        _mutant_lowest_free_slot,
+        _mutant_top_slot_replaced,
+        _mutant_ignores_no_ped,
+    ],
+)
+def test_the_reference_comparison_fails_on_a_wrong_appearance_model(mutant, monkeypatch):
+    monkeypatch.setattr(cw, "appear", mutant)
+    assert occupancy_differences(cw.train(max_peds=SLOTS)) != []
