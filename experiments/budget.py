@@ -35,7 +35,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from dcjax import checkpoint, sweep  # noqa: E402
+from dcjax import checkpoint, stats, sweep  # noqa: E402
 from dcjax.networks import zero_params  # noqa: E402
 from envs_jax import crosswalk as cw  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
@@ -63,7 +63,7 @@ PRESETS = {
     "full": {
         "budgets": [100_000, 150_000, 200_000, 250_000, 300_000, 400_000, 550_000],
         "correction": 50_000,
-        "seeds": 5,
+        "seeds": 10,
         "eval_every": 50_000,
         "episodes": 1000,
         "learner": {},
@@ -71,7 +71,7 @@ PRESETS = {
     "quick": {
         "budgets": [100_000, 200_000],
         "correction": 50_000,
-        "seeds": 2,
+        "seeds": 3,
         "eval_every": 50_000,
         "episodes": 1000,
         "learner": {},
@@ -95,14 +95,30 @@ SCHEDULES = {  # (exploration fraction, final epsilon): the paper's best
 }
 
 
-def preset_for(name: str, select: str = "best", env: str = cw.DEFAULT_ENV) -> dict:
+def preset_for(
+    name: str,
+    select: str = "best",
+    env: str = cw.DEFAULT_ENV,
+    seeds: int | None = None,
+    base_seed: int = 0,
+) -> dict:
     """A preset's settings, with which network of each run is kept
-    (``experiments.training.SELECTIONS``) and the environment preset."""
+    (``experiments.training.SELECTIONS``), the environment preset, the seed count (None: the
+    preset's) and the base seed (seeds ``1000 * base_seed + i``)."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}: one of {sorted(PRESETS)}")
     check_select(select)
     cw.env_facts(env)
-    preset = {**json.loads(json.dumps(PRESETS[name])), "select": select, "env": env}
+    if not isinstance(base_seed, int) or base_seed < 0:
+        raise ValueError(f"invalid base_seed={base_seed!r}: needs an int >= 0")
+    preset = {
+        **json.loads(json.dumps(PRESETS[name])),
+        "select": select,
+        "env": env,
+        "base_seed": base_seed,
+    }
+    if seeds is not None:
+        preset["seeds"] = seeds
     if any(b <= preset["correction"] for b in preset["budgets"]):
         raise ValueError("every budget must exceed the correction's samples")
     for b in [*preset["budgets"], preset["correction"]]:
@@ -119,9 +135,14 @@ def single_budgets(preset: dict) -> list[int]:
 
 @holds_out
 def run(
-    out: Path, preset_name: str = "full", select: str = "best", env: str = cw.DEFAULT_ENV
+    out: Path,
+    preset_name: str = "full",
+    select: str = "best",
+    env: str = cw.DEFAULT_ENV,
+    seeds: int | None = None,
+    base_seed: int = 0,
 ) -> dict:
-    preset = preset_for(preset_name, select, env)
+    preset = preset_for(preset_name, select, env, seeds, base_seed)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "budget.json"
     results: dict = {}
@@ -131,7 +152,7 @@ def run(
             results = old["results"]
         else:
             print(f"{path}: written with other settings; starting over")
-    seeds = list(range(preset["seeds"]))
+    seeds = [1000 * base_seed + i for i in range(preset["seeds"])]
     settings = [{"seed": s} for s in seeds]
 
     def save():
@@ -159,9 +180,9 @@ def run(
         hp = sweep.stack(
             [
                 cm.hparams(
-                    fraction, eps_end, None if lo is None else lo[s], schedule_samples=budget
+                    fraction, eps_end, None if lo is None else lo[i], schedule_samples=budget
                 )
-                for s in seeds
+                for i in range(len(seeds))
             ]
         )
         t0 = time.perf_counter()
@@ -184,7 +205,13 @@ def run(
             scored = None
         else:
             flat, selected, scored = chosen_metrics(
-                result, trainer, cm.evaluation_params(method, env), preset["select"], episodes, hp
+                result,
+                trainer,
+                cm.evaluation_params(method, env),
+                preset["select"],
+                episodes,
+                hp,
+                eval_seed=base_seed,
             )
         paths = save_policies(
             result,
@@ -246,9 +273,10 @@ def run(
         t0 = time.perf_counter()
         lo = single_params(b)
         per_seed = []
-        for s in seeds:
-            metrics = evaluate(jax.random.fold_in(jax.random.key(5), 1000 * b + s), lo[s])
-            per_seed.append({"seed": s, **metrics, "checkpoint": singles[str(b)]["checkpoints"][s]})
+        for i, s in enumerate(seeds):
+            key = jax.random.fold_in(jax.random.fold_in(jax.random.key(5), b), s)
+            metrics = evaluate(key, lo[i])
+            per_seed.append({"seed": s, **metrics, "checkpoint": singles[str(b)]["checkpoints"][i]})
         results[name] = {
             "samples": b,
             "schedule": SCHEDULES["single"],
@@ -299,16 +327,21 @@ def run(
 
 
 def curves(results: dict, preset: dict) -> dict:
-    """Per method: budgets, mean success rate and its standard error across seeds."""
+    """Per method: budgets, mean success rate over seeds with its 95% bootstrap interval
+    (``dcjax.stats.mean_interval``) and its standard error."""
     out = {}
     for method in METHODS:
         rows = [results.get(f"{method}@{b}") for b in preset["budgets"]]
         done = [r for r in rows if r is not None]
-        success = [mean_stderr([p["success"] for p in r["per_seed"]]) for r in done]
+        values = [[p["success"] for p in r["per_seed"]] for r in done]
+        success = [mean_stderr(v) for v in values]
+        intervals = [stats.mean_interval(v) for v in values]
         out[method] = {
             "budgets": [r["samples"] for r in done],
             "mean": [st["mean"] for st in success],
             "stderr": [st["stderr"] for st in success],
+            "low": [ci.low for ci in intervals],
+            "high": [ci.high for ci in intervals],
             "crash_mean": [mean_stderr([p["crash"] for p in r["per_seed"]])["mean"] for r in done],
         }
     return out
@@ -323,10 +356,15 @@ def plot(payload: dict, path: Path) -> None:
         if not c["budgets"]:
             continue
         x = np.asarray(c["budgets"]) / 1000
+        mean = 100 * np.asarray(c["mean"])
+        # The 95% bootstrap interval (a single seed has none: no bar).
+        low = 100 * np.asarray(c.get("low", c["mean"]), float)
+        high = 100 * np.asarray(c.get("high", c["mean"]), float)
+        low, high = np.where(np.isnan(low), mean, low), np.where(np.isnan(high), mean, high)
         ax.errorbar(
             x,
-            100 * np.asarray(c["mean"]),
-            yerr=100 * np.asarray(c["stderr"]),
+            mean,
+            yerr=np.stack([np.clip(mean - low, 0, None), np.clip(high - mean, 0, None)]),
             marker="o",
             ms=4,
             capsize=3,
@@ -337,8 +375,8 @@ def plot(payload: dict, path: Path) -> None:
     ax.set_xlabel("training budget (thousands of samples)")
     ax.set_ylabel("success rate (%)")
     ax.set_title(
-        f"Crosswalk: success against budget ({preset['seeds']} seeds, mean and standard error; "
-        f"{preset['episodes']} episodes)",
+        f"Crosswalk: success against budget ({preset['seeds']} seeds, mean and 95% bootstrap "
+        f"interval; {preset['episodes']} episodes)",
         fontsize=9,
     )
     ax.grid(alpha=0.3)

@@ -318,19 +318,21 @@ def chosen_metrics(
     select: str,
     episodes: int,
     hparams=None,
+    eval_seed: int = 0,
 ):
     """Each run's chosen network (``select``, ``experiments.training.SELECTIONS``): its flat
     parameters (None for the last ones), where it was taken (None likewise) and its crossing
     metrics on ``params``, its evaluation configuration. The last network is scored by its
     final in-program evaluation; a best snapshot by ``episodes`` new episodes (those of
     ``evaluate --checkpoint``), with the in-program metrics that chose it beside.
-    ``hparams``: the runs' stacked HParams, whose ``q`` a correction's network needs."""
+    ``hparams``: the runs' stacked HParams, whose ``q`` a correction's network needs.
+    ``eval_seed``: the key of the new episodes (0: those of ``evaluate --checkpoint``)."""
     runs = result.metrics["samples"].shape[0]
     flat, selected = chosen(result, select)
     if selected is None:
         last = result.metrics["samples"].shape[1] - 1
         return None, None, [learned_metrics(result.metrics, i, last, params) for i in range(runs)]
-    fresh = rescore(trainer, flat, params, episodes, hypers=run_hypers(hparams, runs))
+    fresh = rescore(trainer, flat, params, episodes, eval_seed, run_hypers(hparams, runs))
     metrics = [
         {
             **m,

@@ -4,9 +4,12 @@ of each method (``python -m experiments.crosswalk_curves --out DIR``).
 Nothing is retrained: every run of F2 evaluated a frozen snapshot every ``eval_every`` samples
 (1000 episodes of the evaluation configuration) inside its training program, and
 ``DIR/pareto.json`` holds those histories. This picks, per method (DQN and the two
-corrections), the fastest policy with zero collisions at the end of training (the one with the
-fewest collisions if none is safe) and plots its history. Writes ``DIR/curves.json`` and
-``DIR/curves.png``.
+corrections), its fastest safe policy (no collision and >= 99% success, F2's criterion; the
+one with the fewest collisions if none is safe) and plots its history; ``curves.json`` names
+the run (schedule and seed). "Near-zero collisions" is collisions <= 1% *and* success >= 95%
+from then on (:func:`settles_at`), so that a policy that waits until the time-out does not
+count. Every run's settling point is kept too (``settles_per_run``), for the report's
+comparison over all runs. Writes ``DIR/curves.json`` and ``DIR/curves.png``.
 """
 
 from __future__ import annotations
@@ -32,12 +35,21 @@ from experiments.crosswalk_pareto import representative  # noqa: E402
 
 METHODS = ("dqn", "maxsum_correction", "maxmin_correction")
 NEAR_ZERO = 0.01  # "near 0% collisions": at most 1% of the evaluation episodes
+CROSSES = 0.95  # ... while at least 95% of them succeed
 
 
-def settles_at(samples: list[int], crash: list[float], level: float = NEAR_ZERO) -> int | None:
-    """The first evaluation from which the collision rate stays at or below ``level``."""
-    for i in range(len(crash)):
-        if all(c <= level for c in crash[i:]):
+def settles_at(
+    samples: list[int],
+    crash: list[float],
+    success: list[float],
+    level: float = NEAR_ZERO,
+    crosses: float = CROSSES,
+) -> int | None:
+    """The first evaluation from which collisions stay <= ``level`` and successes >=
+    ``crosses``; None if there is none."""
+    ok = [c <= level and s >= crosses for c, s in zip(crash, success, strict=True)]
+    for i in range(len(ok)):
+        if all(ok[i:]):
             return samples[i]
     return None
 
@@ -56,19 +68,28 @@ def run(out: Path) -> dict:
             )
         best, safe = representative(pareto["methods"][method]["runs"])
         curve = best["curve"]
+        runs = pareto["methods"][method]["runs"]
         curves[method] = {
             "config": best["config"],
+            "schedule_seed": best.get("schedule_seed", 0),
+            "seed": best["seed"],
             "safe": safe,
             "exploration_fraction": best["exploration_fraction"],
             "eps_end": best["eps_end"],
             # Of the network its run kept (pareto.json's): the last one only with --select final.
             "time_to_cross": best["time_to_cross"],
             **curve,
-            "settles_below_1pct_at": settles_at(curve["samples"], curve["crash"]),
+            "settles_below_1pct_at": settles_at(curve["samples"], curve["crash"], curve["success"]),
+            "settles_per_run": [
+                settles_at(r["curve"]["samples"], r["curve"]["crash"], r["curve"]["success"])
+                for r in runs
+            ],
+            "samples_per_run": pareto["methods"][method]["samples_per_run"],
         }
     payload = {
         "methods": curves,
         "near_zero_level": NEAR_ZERO,
+        "success_level": CROSSES,
         "paper": "corrections near 0% collisions within about 100k samples; DQN needs 300k+",
         "settings": {"source": "pareto.json in-training evaluations", **pareto["settings"]},
     }
@@ -89,7 +110,8 @@ def plot(payload: dict, path: Path) -> None:
     }
     for ax, outcome in zip(axes, ("crash", "success", "timeout"), strict=True):
         for method, c in payload["methods"].items():
-            label = cm.LABELS[method] + ("" if c["safe"] else " (no safe policy)")
+            run = f"schedule {c['config']}, seed {c['seed']}"
+            label = f"{cm.LABELS[method]} ({run}" + (")" if c["safe"] else ", no safe policy)")
             ax.plot(
                 [s / 1000 for s in c["samples"]],
                 [100 * v for v in c[outcome]],
@@ -103,8 +125,8 @@ def plot(payload: dict, path: Path) -> None:
     axes[0].legend(fontsize=8)
     episodes = payload["settings"]["preset"]["episodes"]
     fig.suptitle(
-        f"Crosswalk: the fastest safe policy of each method during training "
-        f"(frozen snapshots, {episodes} evaluation episodes)",
+        f"Crosswalk: the fastest safe policy of each method during training (safe: no "
+        f"collision, >= 99% success; frozen snapshots, {episodes} evaluation episodes)",
         fontsize=10,
     )
     fig.tight_layout()

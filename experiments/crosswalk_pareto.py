@@ -17,7 +17,12 @@ samples, metrics, in-training evaluation curve, checkpoint, wall time) after eve
 a rerun resumes at the first unfinished method, and ``DIR/pareto.png`` (two panels, max-sum
 and max-min, each with the DQN, decomposition and correction frontiers).
 
-The paper does not state how many configurations it sampled; the full preset samples 10.
+The paper does not state how many configurations it sampled; the full preset samples 10,
+and trains each with 3 seeds (``schedule_seeds``): each (schedule, seed) run is a point.
+
+"Safe" (:func:`fastest_safe`) is no collision in the evaluation episodes *and* at least 99%
+success (``SAFE``); the paper's criterion, no collision only, is ``criterion="paper"``. A
+policy that waits until the time-out is then not safe by the first.
 """
 
 from __future__ import annotations
@@ -63,6 +68,7 @@ from experiments.training import (  # noqa: E402
 PRESETS = {
     "full": {
         "configs": 10,
+        "schedule_seeds": 3,
         "dqn": 1_000_000,
         "single": 500_000,
         "correction": 500_000,
@@ -71,7 +77,8 @@ PRESETS = {
         "learner": {},
     },
     "quick": {
-        "configs": 4,
+        "configs": 2,
+        "schedule_seeds": 3,
         "dqn": 200_000,
         "single": 160_000,
         "correction": 60_000,
@@ -84,6 +91,7 @@ PRESETS = {
     # finds their programs in the pipeline's compile cache (F5 alone 29.0 s -> 22.5 s, level 0).
     "tiny": {
         "configs": 2,
+        "schedule_seeds": 1,
         "dqn": 6_000,
         "single": 6_000,
         "correction": 2_000,
@@ -120,10 +128,16 @@ def sample_configs(k: int, seed: int = SEARCH_SEED) -> list[dict]:
 
 
 def preset_for(
-    name: str, configs: int | None = None, select: str = "best", env: str = cw.DEFAULT_ENV
+    name: str,
+    configs: int | None = None,
+    select: str = "best",
+    env: str = cw.DEFAULT_ENV,
+    schedule_seeds: int | None = None,
+    base_seed: int = 0,
 ) -> dict:
-    """A preset's settings, with the number of sampled schedules, which network of each run
-    is kept (``experiments.training.SELECTIONS``) and the environment preset."""
+    """A preset's settings, with the number of sampled schedules and of seeds per schedule,
+    which network of each run is kept (``experiments.training.SELECTIONS``), the environment
+    preset and the base seed (``run_seeds``)."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}: one of {sorted(PRESETS)}")
     check_select(select)
@@ -131,7 +145,20 @@ def preset_for(
     preset = json.loads(json.dumps(PRESETS[name]))
     if configs is not None:
         preset["configs"] = configs
-    return {**preset, "select": select, "env": env}
+    if schedule_seeds is not None:
+        preset["schedule_seeds"] = schedule_seeds
+    if not isinstance(base_seed, int) or base_seed < 0:
+        raise ValueError(f"invalid base_seed={base_seed!r}: needs an int >= 0")
+    return {**preset, "select": select, "env": env, "base_seed": base_seed}
+
+
+def run_grid(preset: dict) -> list[tuple[int, int, int]]:
+    """(schedule k, its seed index s, the run's seed) of every run, schedule-major. The seeds
+    are ``1000 * base_seed + k * schedule_seeds + s``: a new base seed shifts every run while
+    the schedules stay the draw of ``SEARCH_SEED``."""
+    per = preset["schedule_seeds"]
+    shift = 1000 * preset.get("base_seed", 0)
+    return [(k, s, shift + k * per + s) for k in range(preset["configs"]) for s in range(per)]
 
 
 def _curve(metrics: dict, i: int) -> dict:
@@ -163,10 +190,32 @@ def _point(run: dict) -> tuple[float, float] | None:
     return run["time_to_cross"], 100.0 * run["crash"]
 
 
-def fastest_safe(runs: list[dict]) -> dict | None:
-    """The fastest policy with zero collisions in its evaluation, or None."""
-    safe = [r for r in runs if r["crash"] == 0 and r["time_to_cross"] is not None]
+SAFE = 0.99  # the least success rate of a safe policy (besides no collision at all)
+CRITERIA = ("safe", "paper")
+
+
+def is_safe(run: dict, criterion: str = "safe") -> bool:
+    """No collision in the evaluation episodes; with ``"safe"`` also >= 99% success."""
+    if criterion not in CRITERIA:
+        raise ValueError(f"invalid criterion={criterion!r}: one of {CRITERIA}")
+    ok = run["crash"] == 0 and run["time_to_cross"] is not None
+    return ok and (criterion == "paper" or run["success"] >= SAFE)
+
+
+def fastest_safe(runs: list[dict], criterion: str = "safe") -> dict | None:
+    """The fastest safe policy (:func:`is_safe`), or None."""
+    safe = [r for r in runs if is_safe(r, criterion)]
     return min(safe, key=lambda r: r["time_to_cross"]) if safe else None
+
+
+def time_with_timeouts(run: dict, timeout_s: float) -> float | None:
+    """The mean time to cross with every timed-out episode counted at the time-out's
+    duration (over the episodes that did not end in a collision)."""
+    s, u = run["success"], run["timeout"]
+    if s + u == 0:
+        return None
+    t = 0.0 if run["time_to_cross"] is None else run["time_to_cross"]
+    return (s * t + u * timeout_s) / (s + u)
 
 
 def representative(runs: list[dict]) -> tuple[dict, bool]:
@@ -179,24 +228,32 @@ def representative(runs: list[dict]) -> tuple[dict, bool]:
     return min(runs, key=key), False
 
 
-def summary(methods: dict) -> dict:
-    """Per method: the fastest safe time (ours, paper's), its hyperparameters, the frontier."""
+def summary(methods: dict, timeout_s: float = 20.0) -> dict:
+    """Per method: the fastest safe time (ours, by both criteria; paper's), its
+    hyperparameters, the frontier. ``timeout_s``: the evaluation time-out in seconds."""
     out = {}
     for name, entry in methods.items():
         if name == "single":
             continue
         runs = entry["runs"]
         best = fastest_safe(runs)
+        paper_best = fastest_safe(runs, "paper")
         pts = [_point(r) for r in runs]
         valid = [i for i, p in enumerate(pts) if p is not None]
         front = [valid[j] for j in pareto_front([pts[i] for i in valid])]
         out[name] = {
             "fastest_safe_time": None if best is None else best["time_to_cross"],
             "fastest_safe_config": None if best is None else best["config"],
+            "fastest_safe_seed": None if best is None else best["seed"],
+            "fastest_safe_time_with_timeouts": None
+            if best is None
+            else time_with_timeouts(best, timeout_s),
+            "fastest_paper_safe_time": None if paper_best is None else paper_best["time_to_cross"],
+            "paper_safe_policies": sum(is_safe(r, "paper") for r in runs),
             "best_hparams": None
             if best is None
             else {k: best[k] for k in ("exploration_fraction", "eps_end")},
-            "safe_policies": sum(r["crash"] == 0 for r in runs),
+            "safe_policies": sum(is_safe(r) for r in runs),
             "policies": len(runs),
             "min_crash": min(r["crash"] for r in runs),
             "frontier": [{"config": runs[i]["config"], "point": pts[i]} for i in front],
@@ -216,8 +273,11 @@ def run(
     configs: int | None = None,
     select: str = "best",
     env: str = cw.DEFAULT_ENV,
+    schedule_seeds: int | None = None,
+    base_seed: int = 0,
 ) -> dict:
-    preset = preset_for(preset_name, configs, select, env)
+    preset = preset_for(preset_name, configs, select, env, schedule_seeds, base_seed)
+    timeout_s = cw.evaluation(env).max_steps * cw.evaluation(env).decision_period
     out.mkdir(parents=True, exist_ok=True)
     path = out / "pareto.json"
     search = sample_configs(preset["configs"])
@@ -228,20 +288,23 @@ def run(
             methods = old["methods"]  # resume: keep the finished methods
         else:
             print(f"{path}: written with other settings; starting over")
-    seeds = list(range(preset["configs"]))
-    settings = [{"config": k, **c} for k, c in enumerate(search)]
-    tags = [f"c{k}" for k in seeds]
+    grid = run_grid(preset)
+    seeds = [seed for *_, seed in grid]
+    settings = [{"config": k, "schedule_seed": s, **search[k]} for k, s, _ in grid]
+    tags = [f"c{k}s{s}" for k, s, _ in grid]
 
     def save():
         payload = {
             "methods": methods,
-            "summary": summary(methods),
+            "summary": summary(methods, timeout_s),
             "paper": {"fastest_safe_time": PAPER_FASTEST_SAFE, "best_hparams": PAPER_BEST_HPARAMS},
             "settings": {
                 "preset": preset,
                 "preset_name": preset_name,
                 "search": {k: list(v) for k, v in SEARCH.items()},
                 "search_seed": SEARCH_SEED,
+                "safe": f"no collision and success >= {SAFE}",
+                "timeout_s": timeout_s,
                 "num_envs": preset.get("num_envs", cm.NUM_ENVS),
                 "evaluation": f"evaluation configuration, {preset['episodes']} episodes, greedy",
                 "env": env,
@@ -271,8 +334,8 @@ def run(
     def stacked_hparams(lo: list | None) -> dqn.HParams:
         return sweep.stack(
             [
-                cm.hparams(c["exploration_fraction"], c["eps_end"], None if lo is None else lo[k])
-                for k, c in enumerate(search)
+                cm.hparams(c["exploration_fraction"], c["eps_end"], None if lo is None else lo[i])
+                for i, c in enumerate(settings)
             ]
         )
 
@@ -300,7 +363,13 @@ def run(
         _, network = cm.model(method, None if lo is None else lo[0], env)
         eval_params = cm.evaluation_params(method, env)
         flat, selected, scored = chosen_metrics(
-            result, trainer, eval_params, preset["select"], preset["episodes"], hp
+            result,
+            trainer,
+            eval_params,
+            preset["select"],
+            preset["episodes"],
+            hp,
+            eval_seed=preset["base_seed"],
         )
         extra = with_selected(extra, selected, len(seeds))
         paths = save_policies(
@@ -340,14 +409,15 @@ def run(
         t0 = time.perf_counter()
         evaluate = cm.decomposition_evaluator(cm.FUSIONS[method], preset["episodes"], env)
         runs = []
-        for k in tqdm(seeds, desc=f"pareto_{method}"):
-            metrics = evaluate(jax.random.fold_in(key, 100 * j + k), lo[k])
-            single_run = methods["single"]["runs"][k]
+        for i in tqdm(range(len(seeds)), desc=f"pareto_{method}"):
+            episodes_key = jax.random.fold_in(jax.random.fold_in(key, j), seeds[i])
+            metrics = evaluate(episodes_key, lo[i])
+            single_run = methods["single"]["runs"][i]
             runs.append(
                 {
                     "method": method,
-                    **settings[k],
-                    "seed": seeds[k],
+                    **settings[i],
+                    "seed": seeds[i],
                     "samples": preset["single"],
                     **{m: metrics[m] for m in ("crash", "success", "timeout", "time_to_cross")},
                     "checkpoint": single_run["checkpoint"],

@@ -20,10 +20,11 @@ score, the sum over seasons of the mean individual reward):
 
 Each learned network is its run's best in-program snapshot, scored again on 100 new episodes
 (``select="best"``, the default, as the paper's released code; ``"final"``: the last network).
-Learned methods run 5 seeds each, all seeds of a method in one program; the four corrections
-(two priors, two lambdas) are one program too, as their prior and lambda are hyperparameters,
-and the baselines and max-sum share one evaluator. Results are written to
-``DIR/fisheries.json`` after every method, so a rerun skips the finished ones.
+Learned methods run 10 seeds each (the full preset; 3 in the quick one), all seeds of a method
+in one program; the four corrections (two priors, two lambdas) are one program too, as their
+prior and lambda are hyperparameters, and the baselines and max-sum share one evaluator.
+Results are written to ``DIR/fisheries.json`` after every method, so a rerun skips the
+finished ones.
 """
 
 from __future__ import annotations
@@ -69,14 +70,14 @@ PAPER = {
 PRESETS = {
     # eval_every: samples between in-program evaluations (divides every budget).
     "full": {
-        "seeds": 5,
+        "seeds": 10,
         "single": 100_000,
         "correction": 60_000,
         "dqn": 160_000,
         "eval_every": 20_000,
     },
     "quick": {
-        "seeds": 2,
+        "seeds": 3,
         "single": 20_000,
         "correction": 12_000,
         "dqn": 32_000,
@@ -242,8 +243,11 @@ def figure(
     preset_name: str | None = None,
     select: str = "best",
     correction: CorrectionSettings = PAPER_CORRECTION,
+    base_seed: int = 0,
 ) -> dict:
     """Run (or resume) F1; ``preset_name`` ("full", "quick", "tiny") overrides ``quick``.
+    ``base_seed``: the runs' seeds are ``1000 * base_seed + i``, clear of the held-out
+    ``SELECTION_SEEDS`` for any base seed, and the evaluation episodes shift with it.
     ``select``: which network of each learned run is kept, saved and scored
     (``experiments.training.SELECTIONS``). ``correction``: how the corrections train."""
     preset_name = preset_name or ("quick" if quick else "full")
@@ -253,7 +257,8 @@ def figure(
     preset = {
         **PRESETS[preset_name],
         "select": select,
-        "correction": dataclasses.asdict(correction),
+        "correction_settings": dataclasses.asdict(correction),
+        "base_seed": base_seed,
     }
     if seeds is not None:
         preset["seeds"] = seeds
@@ -266,8 +271,12 @@ def figure(
     env, params = Fisheries(), multi_boat()
     n, n_actions = params.n_boats, len(params.actions)
     obs0, _ = env.reset(jax.random.key(0), params)
-    key = jax.random.key(2026)
-    run_seeds = list(range(preset["seeds"]))
+    if not isinstance(base_seed, int) or base_seed < 0:
+        raise ValueError(f"invalid base_seed={base_seed!r}: needs an int >= 0")
+    key = jax.random.fold_in(jax.random.key(2026), base_seed)
+    run_seeds = [1000 * base_seed + i for i in range(preset["seeds"])]
+    if set(run_seeds) & set(SELECTION_SEEDS):
+        raise ValueError(f"seeds {run_seeds} overlap the held-out seeds {SELECTION_SEEDS}")
 
     def save(refs):
         payload = {

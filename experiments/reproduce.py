@@ -26,13 +26,22 @@ from pathlib import Path
 
 import jax
 
+from dcjax import stats
 from envs_jax import crosswalk as cw
-from experiments import budget, crosswalk_curves, crosswalk_pareto, fisheries_f1, policy_slices
+from experiments import (
+    budget,
+    claims,
+    crosswalk_curves,
+    crosswalk_pareto,
+    fisheries_f1,
+    policy_slices,
+)
 from experiments import crosswalk_methods as cm
 from experiments.common import (
     command,
     holds_out,
     machine,
+    non_negative_int,
     out_dir,
     positive_int,
     use_all_cores,
@@ -49,6 +58,17 @@ SELECTED = {  # which network of each trained run the report's numbers are of
     "last in-program evaluation.",
 }
 TIMING = "## Timing"  # the report's last section: the only part that differs between runs
+VERDICTS = (
+    "Each claim is judged by the 95% interval of the quantity it states (dcjax.stats): it "
+    "**holds** when the interval excludes the opposite, **does not hold** when it excludes "
+    "the claim, and is **inconclusive** at this seed count otherwise; a comparison whose "
+    "reference has no qualifying policy is **not measurable**."
+)
+SMOKE = (
+    "**Smoke check.** This is not the full preset: its budgets and seed counts are too small "
+    "for its verdicts to say anything about the paper's claims; they show that the pipeline "
+    "runs. Read the full preset's report for verdicts."
+)
 
 
 def enable_compile_cache(path: Path) -> None:
@@ -70,11 +90,16 @@ def run(
     compile_cache: Path | None | bool = True,
     select: str = "best",
     env: str = cw.DEFAULT_ENV,
+    base_seed: int = 0,
+    seeds: int | None = None,
+    schedule_seeds: int | None = None,
 ) -> Path:
     """Run (or resume) F1-F5 into ``out`` and write the report. ``compile_cache``: True for
     ``out/jax_cache``, a folder, or False. ``select``: which network of every trained run is
     kept, saved and scored (``experiments.training.SELECTIONS``). ``env``: the crosswalk
-    environment preset of F2-F5 (``envs_jax.crosswalk.ENVS``)."""
+    environment preset of F2-F5 (``envs_jax.crosswalk.ENVS``). ``base_seed`` shifts every
+    training and evaluation seed (the sampled schedules stay); ``seeds`` overrides the seed
+    counts of F1 and F5, ``schedule_seeds`` the seeds per schedule of F2."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}: one of {PRESETS}")
     check_select(select)
@@ -84,15 +109,27 @@ def run(
         enable_compile_cache(out / "jax_cache" if compile_cache is True else Path(compile_cache))
     log_path = out / "reproduce.json"
     log = json.loads(log_path.read_text()) if log_path.exists() else {}
-    settings = {"preset": preset, "configs": configs, "select": select, "env": env}
+    settings = {
+        "preset": preset,
+        "configs": configs,
+        "select": select,
+        "env": env,
+        "base_seed": base_seed,
+        "seeds": seeds,
+        "schedule_seeds": schedule_seeds,
+    }
     if any(log.get(k) != v for k, v in settings.items()):
         log = {**settings, "stages": {}}
     jobs = {
-        "f1": lambda: fisheries_f1.figure(out, preset_name=preset, select=select),
-        "f2": lambda: crosswalk_pareto.run(out, preset, configs, select, env),
+        "f1": lambda: fisheries_f1.figure(
+            out, seeds=seeds, preset_name=preset, select=select, base_seed=base_seed
+        ),
+        "f2": lambda: crosswalk_pareto.run(
+            out, preset, configs, select, env, schedule_seeds, base_seed
+        ),
         "f3": lambda: crosswalk_curves.run(out),
         "f4": lambda: policy_slices.run(out),
-        "f5": lambda: budget.run(out, preset, select, env),
+        "f5": lambda: budget.run(out, preset, select, env, seeds, base_seed),
     }
     for stage in STAGES:
         entry = log["stages"].setdefault(stage, {"wall_time_s": 0.0, "done": False})
@@ -105,6 +142,7 @@ def run(
         entry["wall_time_s"] += time.perf_counter() - t0
         entry["done"] = True
         write_json(log_path, log)
+    write_json(out / "claims.json", {"settings": settings, "claims": all_claims(out)})
     report = out / "report.md"
     text = render_report(out, log)
     tmp = report.with_suffix(".md.tmp")
@@ -121,22 +159,6 @@ def _fmt(x, digits=2) -> str:
     return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
 
 
-def _verdict(holds: bool | None) -> str:
-    return {True: "holds", False: "does not hold", None: "not measurable"}[holds]
-
-
-def faster_safe(summary: dict, a: str, b: str) -> tuple[bool | None, str]:
-    """Claim "a's fastest safe policy is faster than b's": (holds, by how much)."""
-    ta, tb = summary[a]["fastest_safe_time"], summary[b]["fastest_safe_time"]
-    if ta is None and tb is None:
-        return None, "neither has a safe policy"
-    if ta is None:
-        return False, f"{cm.LABELS[a]} has no safe policy"
-    if tb is None:
-        return True, f"{cm.LABELS[b]} has no safe policy"
-    return ta < tb, f"{tb - ta:+.2f} s"
-
-
 def dominated_share(front_a: list, front_b: list) -> float:
     """The share of b's frontier points that some point of a's frontier weakly dominates."""
     if not front_b:
@@ -147,7 +169,53 @@ def dominated_share(front_a: list, front_b: list) -> float:
     return hits / len(front_b)
 
 
-def f1_section(out: Path) -> list[str]:
+def frontier(runs: list[dict]) -> list[tuple[float, float]]:
+    """The (time to cross, collision %) points of a method's Pareto frontier."""
+    pts = [p for p in (crosswalk_pareto._point(r) for r in runs) if p is not None]
+    return [pts[i] for i in crosswalk_pareto.pareto_front(pts)]
+
+
+def frontier_share(runs_a: list[dict], runs_b: list[dict]) -> float:
+    return dominated_share(frontier(runs_a), frontier(runs_b))
+
+
+def _claims_table(claims_list: list[claims.Claim], smoke: bool) -> list[str]:
+    return [*claims.HEADER, *(c.row(smoke) for c in claims_list)]
+
+
+def f1_claims(payload: dict) -> list[claims.Claim]:
+    methods = payload["methods"]
+    scores = {k: methods[k]["scores"] for k in methods if "scores" in methods[k]}
+    pairs = [
+        ("max-sum + correction beats max-sum", "13.89 > 12.62", "max_sum_correction", "max_sum"),
+        (
+            "max-sum + correction beats decomposed DQN",
+            "13.89 > 13.77",
+            "max_sum_correction",
+            "decomposed_dqn",
+        ),
+        ("decomposed DQN beats max-sum", "13.77 > 12.62", "decomposed_dqn", "max_sum"),
+    ]
+    if "max_sum_correction_reg" in methods:
+        lam = fisheries_f1.REGULARIZATION
+        pairs += [
+            (
+                f"max-sum + correction (λ = {lam:g}) beats max-sum",
+                "–",
+                "max_sum_correction_reg",
+                "max_sum",
+            ),
+            (
+                f"max-sum + correction (λ = {lam:g}) beats decomposed DQN",
+                "–",
+                "max_sum_correction_reg",
+                "decomposed_dqn",
+            ),
+        ]
+    return [claims.paired_better(t, p, scores[a], scores[b]) for t, p, a, b in pairs]
+
+
+def f1_section(out: Path, smoke: bool = False) -> list[str]:
     payload = json.loads((out / "fisheries.json").read_text())
     methods, paper = payload["methods"], payload["paper"]
     seeds = payload["settings"]["preset"]["seeds"]
@@ -156,7 +224,8 @@ def f1_section(out: Path) -> list[str]:
         "",
         "![F1](fisheries.png)",
         "",
-        f"Score over 100 episodes; learned methods: mean ± standard error over {seeds} seeds.",
+        f"Score over 100 episodes; learned methods: mean over {seeds} seeds with its 95% "
+        "bootstrap interval.",
         "",
         "| policy | ours | paper | ours − paper |",
         "|---|---|---|---|",
@@ -168,104 +237,105 @@ def f1_section(out: Path) -> list[str]:
         p = paper.get(name)
         diff = "–" if p is None else f"{m['mean'] - p:+.2f}"
         label = fisheries_f1.LABELS[name].replace("\n", " ")
-        lines.append(f"| {label} | {m['mean']:.2f} ± {m['stderr']:.2f} | {_fmt(p)} | {diff} |")
+        if len(m.get("scores", [])) > 1:
+            ci = stats.mean_interval(m["scores"])
+            ours = f"{ci.estimate:.2f} [{ci.low:.2f}, {ci.high:.2f}]"
+        else:
+            ours = f"{m['mean']:.2f} ± {m['stderr']:.2f}"
+        lines.append(f"| {label} | {ours} | {_fmt(p)} | {diff} |")
     refs = payload["references"]
     lines += [
         "",
         f"DP optimum of the aggregate model: best stationary {refs['dp_stationary']:.3f}, "
         f"best time-aware {refs['dp_time_aware']:.3f}.",
         "",
-        "| claim (paper) | ours | verdict |",
-        "|---|---|---|",
+        "Claims: the paired difference of per-seed scores (the first minus the second).",
+        "",
+        *_claims_table(f1_claims(payload), smoke),
     ]
-    ms, msc, dd = (methods[k]["mean"] for k in ("max_sum", "max_sum_correction", "decomposed_dqn"))
-    claims = [
-        ("max-sum + correction beats max-sum (13.89 > 12.62)", msc, ms),
-        ("max-sum + correction beats decomposed DQN (13.89 > 13.77)", msc, dd),
-        ("decomposed DQN beats max-sum (13.77 > 12.62)", dd, ms),
-    ]
-    reg = methods.get("max_sum_correction_reg")
-    if reg is not None:
-        lam = fisheries_f1.REGULARIZATION
-        claims += [
-            (f"max-sum + correction (λ = {lam:g}) beats max-sum", reg["mean"], ms),
-            (f"max-sum + correction (λ = {lam:g}) beats decomposed DQN", reg["mean"], dd),
-        ]
-    for text, a, b in claims:
-        lines.append(f"| {text} | {a:.2f} vs {b:.2f} ({a - b:+.2f}) | {_verdict(a > b)} |")
-    if reg is not None:
+    if "max_sum_correction_reg" in methods:
         lines += [
             "",
             "λ is the weight of the regulariser λ·mean(δ²) (spec/algorithms.md), chosen on "
             "held-out seeds 100-104 (`python -m experiments.fisheries regularization`), never "
-            "on these. Each boat's correction is trained on its own reward, while its catch "
-            "lowers every region's future stock: unregularised, the corrections move away "
-            "from the max-sum policy during training and lose score.",
+            "on these.",
         ]
     return lines
 
 
-def f2_section(out: Path) -> list[str]:
+F2_FASTER = (
+    ("maxsum_correction", "maxsum", "9.84 < 10.06"),
+    ("maxmin_correction", "maxmin", "8.38 < 9.65"),
+    ("maxsum_correction", "dqn", "9.84 < 10.70"),
+    ("maxmin_correction", "dqn", "8.38 < 10.70"),
+    ("maxmin", "dqn", "9.65 < 10.70"),
+)
+F2_DOMINATES = (
+    ("maxsum_correction", "maxsum"),
+    ("maxsum_correction", "dqn"),
+    ("maxmin_correction", "maxmin"),
+    ("maxmin_correction", "dqn"),
+)
+
+
+def f2_claims(payload: dict) -> list[claims.Claim]:
+    runs = {k: v["runs"] for k, v in payload["methods"].items()}
+    out = []
+    for a, b, paper in F2_FASTER:
+        text = f"fastest safe {cm.LABELS[a]} faster than {cm.LABELS[b]}"
+        out.append(claims.faster_safe(text, paper, runs[a], runs[b], crosswalk_pareto.fastest_safe))
+    for a, b in F2_DOMINATES:
+        text = f"{cm.LABELS[a]} frontier dominates {cm.LABELS[b]}'s"
+        out.append(claims.dominates(text, "yes", runs[a], runs[b], frontier_share))
+    return out
+
+
+def f2_section(out: Path, smoke: bool = False) -> list[str]:
     payload = json.loads((out / "pareto.json").read_text())
     s = payload["summary"]
     preset = payload["settings"]["preset"]
+    per = preset.get("schedule_seeds", 1)
+    timeout_s = payload["settings"].get("timeout_s", 50.0)
     lines = [
         "## F2: crosswalk Pareto frontiers",
         "",
         "![F2](pareto.png)",
         "",
-        f"{preset['configs']} sampled exploration schedules; DQN {preset['dqn']:,} samples, "
-        f"single network {preset['single']:,}, corrections {preset['correction']:,} more; "
-        f"{preset['episodes']} evaluation episodes per policy.",
+        f"{preset['configs']} sampled exploration schedules, {per} seed(s) each (each run a "
+        f"point); DQN {preset['dqn']:,} samples, single network {preset['single']:,}, "
+        f"corrections {preset['correction']:,} more; {preset['episodes']} evaluation episodes "
+        "per policy.",
         "",
-        "| method | fastest safe time, ours (s) | its success rate | paper (s) "
-        "| safe policies | fewest collisions |",
-        "|---|---|---|---|---|---|",
+        "| method | fastest safe time (s) | with time-outs (s) | its run | safe policies "
+        "| paper's criterion: fastest (s), policies | paper (s) | fewest collisions |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for name in ("dqn", "maxsum", "maxsum_correction", "maxmin", "maxmin_correction"):
         m = s[name]
         best = crosswalk_pareto.fastest_safe(payload["methods"][name]["runs"])
-        success = "–" if best is None else f"{100 * best['success']:.1f}%"
+        run = "–" if best is None else f"schedule {best['config']}, seed {best['seed']}"
         lines.append(
-            f"| {cm.LABELS[name]} | {_fmt(m['fastest_safe_time'])} | {success} | "
-            f"{_fmt(m['paper_fastest_safe_time'])} | {m['safe_policies']}/{m['policies']} | "
-            f"{100 * m['min_crash']:.1f}% |"
+            f"| {cm.LABELS[name]} | {_fmt(m['fastest_safe_time'])} | "
+            f"{_fmt(m.get('fastest_safe_time_with_timeouts'))} | {run} | "
+            f"{m['safe_policies']}/{m['policies']} | "
+            f"{_fmt(m.get('fastest_paper_safe_time'))}, "
+            f"{m.get('paper_safe_policies', '–')}/{m['policies']} | "
+            f"{_fmt(m['paper_fastest_safe_time'])} | {100 * m['min_crash']:.1f}% |"
         )
     lines += [
         "",
-        "Safe = no collision in the evaluation episodes (the paper's criterion); the time to "
-        "cross averages the successful episodes only, so a safe policy that mostly waits until "
-        "the time-out shows a low success rate beside its time.",
-    ]
-    lines += ["", "| claim (paper) | ours | verdict |", "|---|---|---|"]
-    for a, b, paper in (
-        ("maxsum_correction", "maxsum", "9.84 < 10.06"),
-        ("maxmin_correction", "maxmin", "8.38 < 9.65"),
-        ("maxsum_correction", "dqn", "9.84 < 10.70"),
-        ("maxmin_correction", "dqn", "8.38 < 10.70"),
-        ("maxmin", "dqn", "9.65 < 10.70"),
-    ):
-        holds, by = faster_safe(s, a, b)
-        best = crosswalk_pareto.fastest_safe(payload["methods"][a]["runs"])
-        if best is not None and best["success"] < 0.9:
-            by += f" (its policy crosses in {100 * best['success']:.1f}% of the episodes)"
-        lines.append(
-            f"| fastest safe {cm.LABELS[a]} faster than {cm.LABELS[b]} ({paper}) | {by} | "
-            f"{_verdict(holds)} |"
-        )
-    fronts = {k: [tuple(f["point"]) for f in v["frontier"]] for k, v in s.items()}
-    for a, b in (
-        ("maxsum_correction", "maxsum"),
-        ("maxsum_correction", "dqn"),
-        ("maxmin_correction", "maxmin"),
-        ("maxmin_correction", "dqn"),
-    ):
-        share = dominated_share(fronts[a], fronts[b])
-        lines.append(
-            f"| {cm.LABELS[a]} frontier dominates {cm.LABELS[b]}'s (paper: yes) | "
-            f"{100 * share:.0f}% of its points dominated | {_verdict(share == 1.0)} |"
-        )
-    lines += [
+        f"Safe = no collision in the evaluation episodes and at least "
+        f"{100 * crosswalk_pareto.SAFE:.0f}% success; the paper's criterion (no collision "
+        "only) is shown beside it. The time to cross averages the successful episodes (the "
+        "paper's way); \"with time-outs\" counts every timed-out episode at the time-out's "
+        f"{timeout_s:g} s.",
+        "",
+        "Claims: the fastest safe time of the reference minus the claimed method's, the "
+        "fastest chosen again in every resample of the runs (seeds resampled within each "
+        "schedule); frontier dominance as the share of the reference's frontier points "
+        "dominated, resampled the same way.",
+        "",
+        *_claims_table(f2_claims(payload), smoke),
         "",
         "Best hyperparameters (exploration fraction / final ε of the fastest safe policy):",
         "",
@@ -282,38 +352,53 @@ def f2_section(out: Path) -> list[str]:
     return lines
 
 
-def f3_section(out: Path) -> list[str]:
+def f3_claims(payload: dict) -> list[claims.Claim]:
+    m = payload["methods"]
+    return [
+        claims.settles_sooner(
+            f"{cm.LABELS[name]} reaches near-zero collisions sooner than DQN",
+            "~100k vs 300k+",
+            m[name]["settles_per_run"],
+            m[name]["samples_per_run"],
+            m["dqn"]["settles_per_run"],
+            m["dqn"]["samples_per_run"],
+        )
+        for name in ("maxsum_correction", "maxmin_correction")
+    ]
+
+
+def f3_section(out: Path, smoke: bool = False) -> list[str]:
     payload = json.loads((out / "curves.json").read_text())
     lines = [
         "## F3: crosswalk training curves",
         "",
         "![F3](curves.png)",
         "",
-        "| method | policy (config) | collisions stay ≤ 1% from (samples) | paper |",
-        "|---|---|---|---|",
+        "Near-zero collisions: collisions ≤ 1% and success ≥ 95% from that evaluation on.",
+        "",
+        "| method | policy shown (schedule, seed) | settles from (samples) | runs that settle | "
+        "paper |",
+        "|---|---|---|---|---|",
     ]
     paper = {"dqn": "300k+", "maxsum_correction": "~100k", "maxmin_correction": "~100k"}
     for name, c in payload["methods"].items():
-        tag = f"{c['config']}" + ("" if c["safe"] else " (no safe policy)")
+        tag = f"{c['config']}, {c.get('seed', c['config'])}" + (
+            "" if c["safe"] else " (no safe policy)"
+        )
         at = c["settles_below_1pct_at"]
+        per_run = c.get("settles_per_run", [])
+        settled = sum(x is not None for x in per_run)
         lines.append(
             f"| {cm.LABELS[name]} | {tag} | {'never' if at is None else f'{at:,}'} | "
-            f"{paper[name]} |"
+            f"{settled}/{len(per_run)} | {paper[name]} |"
         )
-    dqn_at = payload["methods"]["dqn"]["settles_below_1pct_at"]
-    lines += ["", "| claim (paper) | ours | verdict |", "|---|---|---|"]
-    for name in ("maxsum_correction", "maxmin_correction"):
-        at = payload["methods"][name]["settles_below_1pct_at"]
-        if at is None:
-            holds, text = False, "never settles"
-        elif dqn_at is None:
-            holds, text = True, f"{at:,} vs DQN never"
-        else:
-            holds, text = at < dqn_at, f"{at:,} vs {dqn_at:,}"
-        lines.append(
-            f"| {cm.LABELS[name]} reaches near-zero collisions sooner than DQN | {text} | "
-            f"{_verdict(holds)} |"
-        )
+    lines += [
+        "",
+        "Claims: over all runs of F2, the mean samples until they settle (DQN's minus the "
+        "correction's, thousands), a run that never settles counted at the shorter budget.",
+        "",
+        *_claims_table(f3_claims(payload), smoke),
+    ]
     return lines
 
 
@@ -334,7 +419,48 @@ def f4_section(out: Path) -> list[str]:
     return lines
 
 
-def f5_section(out: Path) -> list[str]:
+def f5_claims(payload: dict) -> list[claims.Claim]:
+    preset = payload["settings"]["preset"]
+    budgets = preset["budgets"]
+    results = payload["results"]
+    success = {
+        m: {
+            b: [p["success"] for p in results[f"{m}@{b}"]["per_seed"]]
+            for b in budgets
+            if f"{m}@{b}" in results
+        }
+        for m in budget.METHODS
+    }
+    low = [b for b in budgets if b <= 200_000] or budgets[:1]
+    low_text = ", ".join(f"{b // 1000}k" for b in low)
+    return [
+        claims.above_at_budgets(
+            f"{cm.LABELS[name]} above DQN at low budgets ({low_text})",
+            "yes",
+            success[name],
+            success["dqn"],
+            low,
+        )
+        for name in ("maxmin_correction", "vdn")
+    ] + [
+        claims.above_at_budgets(
+            "correction above VDN in most budgets",
+            "yes",
+            success["maxmin_correction"],
+            success["vdn"],
+            budgets,
+            rule="most",
+        ),
+        claims.smallest_spread(
+            "the correction has the smallest standard error over seeds",
+            "yes",
+            success,
+            "maxmin_correction",
+        ),
+    ]
+
+
+def f5_section(out: Path, smoke: bool = False) -> list[str]:
     payload = json.loads((out / "budget.json").read_text())
     curves = payload["curves"]
     preset = payload["settings"]["preset"]
@@ -344,55 +470,66 @@ def f5_section(out: Path) -> list[str]:
         "",
         "![F5](budget.png)",
         "",
-        f"Success rate (%), mean ± standard error over {preset['seeds']} seeds; the correction "
-        f"uses {preset['correction']:,} samples, the rest pre-trains the single network.",
+        f"Success rate (%), mean over {preset['seeds']} seeds [95% bootstrap interval]; the "
+        f"correction uses {preset['correction']:,} samples, the rest pre-trains the single "
+        "network.",
         "",
         "| method | " + " | ".join(f"{b // 1000}k" for b in budgets) + " |",
         "|---|" + "---|" * len(budgets),
     ]
     for name, c in curves.items():
+        low, high = c.get("low", c["mean"]), c.get("high", c["mean"])
         cells = " | ".join(
-            f"{100 * m:.1f} ± {100 * e:.1f}" for m, e in zip(c["mean"], c["stderr"], strict=True)
+            f"{100 * m:.1f} [{_fmt(100 * lo, 1)}, {_fmt(100 * hi, 1)}]"
+            for m, lo, hi in zip(c["mean"], low, high, strict=True)
         )
         lines.append(f"| {cm.LABELS[name]} | {cells} |")
-    mean = {k: dict(zip(c["budgets"], c["mean"], strict=True)) for k, c in curves.items()}
-    low = [b for b in budgets if b <= 200_000] or budgets[:1]
-    lines += ["", "| claim (paper) | ours | verdict |", "|---|---|---|"]
-    low_text = ", ".join(f"{b // 1000}k" for b in low)
-    for name in ("maxmin_correction", "vdn"):
-        wins = sum(mean[name][b] > mean["dqn"][b] for b in low)
-        lines.append(
-            f"| {cm.LABELS[name]} above DQN at low budgets ({low_text}) "
-            f"| {wins}/{len(low)} budgets | {_verdict(wins == len(low))} |"
-        )
-    wins = sum(mean["maxmin_correction"][b] > mean["vdn"][b] for b in budgets)
-    lines.append(
-        f"| correction above VDN in most budgets | {wins}/{len(budgets)} | "
-        f"{_verdict(wins > len(budgets) / 2)} |"
-    )
-    se = {k: sum(c["stderr"]) / len(c["stderr"]) for k, c in curves.items()}
-    smallest = min(se, key=se.get)
-    lines.append(
-        "| the correction has the smallest standard error | mean s.e. "
-        + ", ".join(f"{cm.LABELS[k]} {100 * v:.1f}" for k, v in se.items())
-        + f" | {_verdict(smallest == 'maxmin_correction')} |"
-    )
+    lines += [
+        "",
+        "Claims: at each budget the paired difference of per-seed success rates (seeds "
+        "shared); a claim over several budgets combines their verdicts as its text says.",
+        "",
+        *_claims_table(f5_claims(payload), smoke),
+    ]
     return lines
+
+
+def all_claims(out: Path) -> dict[str, list[dict]]:
+    """Every claim record of the figures present in ``out``, for ``claims.json``."""
+    makers = {
+        "f1": ("fisheries.json", f1_claims),
+        "f2": ("pareto.json", f2_claims),
+        "f3": ("curves.json", f3_claims),
+        "f5": ("budget.json", f5_claims),
+    }
+    found = {}
+    for stage, (name, make) in makers.items():
+        if (out / name).exists():
+            found[stage] = [c.to_dict() for c in make(json.loads((out / name).read_text()))]
+    return found
 
 
 def render_report(out: Path, log: dict) -> str:
     lines = [
         "# dcjax: reproduction of Bouton et al., decomposition methods with deep corrections",
         "",
-        f"Preset `{log['preset']}`. Our numbers are measured in this project's environments, "
-        "beside the paper's (measured in theirs); nothing is tuned to match. Collision and "
-        "success rates and times to cross are on the crosswalk evaluation configuration.",
+        f"Preset `{log['preset']}`, crosswalk environment `{log.get('env', 'released_2019')}`, "
+        f"base seed {log.get('base_seed', 0)}. Our numbers are measured in this project's "
+        "environments, beside the paper's (measured in theirs); nothing is tuned to match. "
+        "Collision and success rates and times to cross are on the crosswalk evaluation "
+        "configuration.",
         "",
         SELECTED[log.get("select", "final")],
         "",
+        VERDICTS,
+        "",
     ]
-    for section in (f1_section, f2_section, f3_section, f4_section, f5_section):
-        lines += section(out) + [""]
+    smoke = log["preset"] != "full"
+    if smoke:
+        lines += [SMOKE, ""]
+    for section in (f1_section, f2_section, f3_section, f5_section):
+        lines += section(out, smoke) + [""]
+    lines += f4_section(out) + [""]
     total = sum(e["wall_time_s"] for e in log["stages"].values())
     lines += [
         TIMING,
@@ -419,6 +556,18 @@ def main(argv=None) -> None:
     parser.add_argument("--quick", action="store_true", help="the quick preset (minutes)")
     parser.add_argument("--preset", choices=PRESETS, default=None, help="overrides --quick")
     parser.add_argument("--configs", type=positive_int, default=None, help="F2 schedules")
+    parser.add_argument(
+        "--seeds", type=positive_int, default=None, help="seeds of F1 and F5 (preset's default)"
+    )
+    parser.add_argument(
+        "--schedule-seeds", type=positive_int, default=None, help="F2 seeds per schedule"
+    )
+    parser.add_argument(
+        "--base-seed",
+        type=non_negative_int,
+        default=0,
+        help="shifts every training and evaluation seed (the schedules stay)",
+    )
     parser.add_argument("--select", choices=SELECTIONS, default="best", help=SELECT_HELP)
     parser.add_argument(
         "--compile-cache",
@@ -434,7 +583,17 @@ def main(argv=None) -> None:
     preset = args.preset or ("quick" if args.quick else "full")
     t0 = time.perf_counter()
     cache = False if args.no_compile_cache else (args.compile_cache or True)
-    report = run(args.out, preset, args.configs, cache, args.select, args.env)
+    report = run(
+        args.out,
+        preset,
+        args.configs,
+        cache,
+        args.select,
+        args.env,
+        args.base_seed,
+        args.seeds,
+        args.schedule_seeds,
+    )
     print(f"wrote {report} ({time.perf_counter() - t0:.0f} s in this invocation)")
 
 

@@ -25,8 +25,18 @@ from experiments.crosswalk_methods import load_q
 # Analysis, hand-computed
 
 
-def _run(config, crash, time_to_cross):
-    return {"config": config, "crash": crash, "time_to_cross": time_to_cross}
+def _run(config, crash, time_to_cross, success=None, seed=None):
+    if success is None:
+        success = 0.0 if time_to_cross is None else 1.0 - crash
+    seed = config if seed is None else seed
+    return {
+        "config": config,
+        "seed": seed,
+        "crash": crash,
+        "success": success,
+        "timeout": 1.0 - crash - success,
+        "time_to_cross": time_to_cross,
+    }
 
 
 def test_pareto_front_keeps_the_non_dominated_points_fastest_first():
@@ -43,6 +53,13 @@ def test_fastest_safe_and_the_representative_when_none_is_safe():
     unsafe = [_run(0, 0.02, 9.0), _run(1, 0.01, 12.0), _run(2, 0.01, 11.0)]
     assert crosswalk_pareto.fastest_safe(unsafe) is None
     assert crosswalk_pareto.representative(unsafe) == (unsafe[2], False)
+    # A policy that waits: no collision, 45% success. Safe by the paper's criterion only.
+    waits = [_run(0, 0.0, 21.1, success=0.45), _run(1, 0.0, 12.0, success=0.99)]
+    assert crosswalk_pareto.fastest_safe(waits)["config"] == 1
+    assert crosswalk_pareto.fastest_safe(waits[:1]) is None
+    assert crosswalk_pareto.fastest_safe(waits[:1], "paper")["config"] == 0
+    # Time-outs counted at 20 s: (0.45 * 21.1 + 0.55 * 20) / 1.0.
+    assert crosswalk_pareto.time_with_timeouts(waits[0], 20.0) == pytest.approx(20.495)
 
 
 def test_search_draws_the_papers_ranges_reproducibly():
@@ -56,21 +73,41 @@ def test_search_draws_the_papers_ranges_reproducibly():
 
 def test_collisions_settle_at_the_first_evaluation_after_which_they_stay_low():
     samples = [20, 40, 60, 80, 100]
-    assert crosswalk_curves.settles_at(samples, [0.2, 0.0, 0.05, 0.01, 0.0]) == 80
-    assert crosswalk_curves.settles_at(samples, [0.0, 0.0, 0.0, 0.0, 0.02]) is None
-    assert crosswalk_curves.settles_at(samples, [0.0] * 5) == 20
+    crossing = [1.0] * 5
+    assert crosswalk_curves.settles_at(samples, [0.2, 0.0, 0.05, 0.01, 0.0], crossing) == 80
+    assert crosswalk_curves.settles_at(samples, [0.0, 0.0, 0.0, 0.0, 0.02], crossing) is None
+    assert crosswalk_curves.settles_at(samples, [0.0] * 5, crossing) == 20
+    # A policy that waits has no collision, and does not count as settled until it crosses.
+    assert crosswalk_curves.settles_at(samples, [0.0] * 5, [0.0, 0.5, 0.96, 0.97, 0.99]) == 60
+    assert crosswalk_curves.settles_at(samples, [0.0] * 5, [0.0] * 5) is None
 
 
 def test_claims_faster_safe_and_frontier_domination():
-    summary = {
-        "dqn": {"fastest_safe_time": 10.7},
-        "maxmin": {"fastest_safe_time": None},
-        "maxmin_correction": {"fastest_safe_time": 8.4},
-    }
-    holds, by = reproduce.faster_safe(summary, "maxmin_correction", "dqn")
-    assert holds and by == "+2.30 s"
-    assert reproduce.faster_safe(summary, "maxmin", "dqn")[0] is False
-    assert reproduce.faster_safe(summary, "maxmin_correction", "maxmin")[0] is True
+    from dcjax import stats
+    from experiments import claims
+
+    fastest = crosswalk_pareto.fastest_safe
+    # Three schedules, three seeds each; every correction run is safe and about 2 s faster.
+    corr = [
+        _run(k, 0.0, 8.4 + 0.1 * s + 0.2 * k, seed=3 * k + s) for k in range(3) for s in range(3)
+    ]
+    dqn = [_run(k, 0.0, 10.7 + 0.1 * s, seed=3 * k + s) for k in range(3) for s in range(3)]
+    claim = claims.faster_safe("c faster than d", "8.38 < 10.70", corr, dqn, fastest)
+    assert claim.verdict == stats.HOLDS and claim.interval.estimate == pytest.approx(2.3)
+    assert claim.interval.low > 0 and claim.interval.n == 18
+    slower = claims.faster_safe("d faster than c", "", dqn, corr, fastest)
+    assert slower.verdict == stats.DOES_NOT_HOLD
+    # One fast outlier among slow runs: the resamples that miss it make it inconclusive.
+    mixed = [_run(0, 0.0, 9.0, seed=0)] + [_run(k, 0.0, 11.5, seed=9 + k) for k in range(1, 3)]
+    mixed += [_run(0, 0.02, 7.0, seed=20), _run(0, 0.02, 7.0, seed=21)]
+    assert claims.faster_safe("m", "", mixed, dqn, fastest).verdict == stats.INCONCLUSIVE
+    # The reference with no safe policy: not measurable, never "holds" (the quick report's
+    # bug: a correction crossing in 45% of the episodes "beat" a reference with none).
+    unsafe = [_run(k, 0.01, 9.0) for k in range(3)]
+    assert claims.faster_safe("c", "", corr, unsafe, fastest).verdict == stats.NOT_MEASURABLE
+    assert claims.faster_safe("u", "", unsafe, dqn, fastest).verdict == stats.DOES_NOT_HOLD
+    waits = [_run(k, 0.0, 21.1, success=0.45) for k in range(3)]
+    assert claims.faster_safe("w", "", waits, unsafe, fastest).verdict == stats.NOT_MEASURABLE
     front_a = [(8.0, 1.0), (9.0, 0.0)]
     assert reproduce.dominated_share(front_a, [(8.5, 1.0), (10.0, 0.0)]) == 1.0
     assert reproduce.dominated_share(front_a, [(7.0, 3.0), (10.0, 0.0)]) == 0.5
@@ -151,7 +188,7 @@ def reproduced(tmp_path_factory):
     killed = {
         "fisheries": (a / "fisheries.json").read_bytes(),
         "pareto": json.loads((a / "pareto.json").read_text()),
-        "single_mtime": (a / "checkpoints" / "pareto_single_c0.npz").stat().st_mtime_ns,
+        "single_mtime": (a / "checkpoints" / "pareto_single_c0s0.npz").stat().st_mtime_ns,
         "report_existed": (a / "report.md").exists(),
     }
     (b / "checkpoints").mkdir()
@@ -176,7 +213,8 @@ def test_a_killed_run_resumes_to_the_uninterrupted_report(reproduced):
     assert "single" in killed["pareto"]["methods"]
     # Finished work is kept, not redone: F1's results and F2's single networks.
     assert (a / "fisheries.json").read_bytes() == killed["fisheries"]
-    assert (a / "checkpoints" / "pareto_single_c0.npz").stat().st_mtime_ns == killed["single_mtime"]
+    single = a / "checkpoints" / "pareto_single_c0s0.npz"
+    assert single.stat().st_mtime_ns == killed["single_mtime"]
     report_a, report_b = (a / "report.md").read_text(), (b / "report.md").read_text()
     assert _numbers(report_a) == _numbers(report_b)
     for name in ("fisheries", "pareto", "curves", "slices", "budget"):
@@ -190,16 +228,22 @@ def test_report_structure_and_sane_numbers(reproduced):
         assert heading in report
     for figure in ("fisheries.png", "pareto.png", "curves.png", "slices.png", "budget.png"):
         assert f"]({figure})" in report
-    verdicts = re.findall(r"\| (holds|does not hold|not measurable) \|", report)
+    verdicts = re.findall(
+        r"\| (holds|does not hold|inconclusive|not measurable) \(smoke check\) \|", report
+    )
     assert len(verdicts) >= 15
+    assert "**Smoke check.**" in report
+    written = json.loads((a / "claims.json").read_text())["claims"]
+    assert sum(len(v) for v in written.values()) == len(verdicts)
     # The paper's numbers sit beside ours.
     for paper in ("12.62", "13.89", "10.06", "8.38", "0.50 / 0.01"):
         assert paper in report
 
     pareto = json.loads((a / "pareto.json").read_text())
     configs = pareto["settings"]["preset"]["configs"]
+    per = pareto["settings"]["preset"]["schedule_seeds"]
     for method, entry in pareto["methods"].items():
-        assert len(entry["runs"]) == configs
+        assert len(entry["runs"]) == configs * per
         for r in entry["runs"]:
             rates = r["crash"] + r["success"] + r["timeout"]
             assert rates == pytest.approx(1.0, abs=1e-5), method
@@ -251,6 +295,27 @@ def test_every_saved_crosswalk_policy_reloads_and_renders(reproduced, tmp_path):
 
     path = a / pareto["methods"]["maxmin_correction"]["runs"][1]["checkpoint"]
     cw_exp.main(["render", "--checkpoint", str(path), "--out", str(tmp_path)])
-    assert len(list(tmp_path.glob("episode_pareto_maxmin_correction_c1_eval_0.*"))) == 2
+    pattern = "episode_pareto_maxmin_correction_c1s0_paper_eval_0.*"
+    assert len(list(tmp_path.glob(pattern))) == 2
     with pytest.raises(SystemExit):
         cw_exp.main(["render", "--checkpoint", str(tmp_path / "missing.npz"), "--out", "x"])
+
+
+def test_claims_over_budgets_and_frontiers():
+    from dcjax import stats
+    from experiments import claims
+
+    up = {b: [0.9, 0.8, 0.85, 0.95] for b in (100, 200)}
+    down = {b: [0.5, 0.4, 0.45, 0.55] for b in (100, 200)}
+    mixed = {100: [0.9, 0.8, 0.85, 0.95], 200: [0.5, 0.9, 0.45, 0.95]}
+    assert claims.above_at_budgets("a", "", up, down, [100, 200]).verdict == stats.HOLDS
+    assert claims.above_at_budgets("a", "", down, up, [100, 200]).verdict == stats.DOES_NOT_HOLD
+    assert claims.above_at_budgets("a", "", mixed, down, [100, 200]).verdict == stats.INCONCLUSIVE
+    most = claims.above_at_budgets("a", "", mixed, down, [100, 200], rule="most")
+    assert most.verdict == stats.INCONCLUSIVE and "holds at 1" in most.note
+    # Frontier dominance, resampled: a's single point beats every point of b's.
+    a = [_run(k, 0.0, 8.0 + 0.1 * k) for k in range(3)]
+    b = [_run(k, 0.01, 10.0 + k) for k in range(3)]
+    share = reproduce.frontier_share
+    assert claims.dominates("a over b", "yes", a, b, share).verdict == stats.HOLDS
+    assert claims.dominates("b over a", "yes", b, a, share).verdict == stats.DOES_NOT_HOLD
