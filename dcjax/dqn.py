@@ -57,6 +57,9 @@ class DQNConfig:
     per_beta: float = 0.4  # fixed importance-sampling exponent (weights / batch max)
     max_grad_norm: float = 10.0
     huber_delta: float = 1.0
+    # "huber" (the paper's learner) or "squared" (0.5 td^2, as rejax's DQN). A huge huber_delta
+    # is no substitute: optax.huber_loss's gradient vanishes there (delta 1e9: zero).
+    loss: str = "huber"
     eps_start: float = 1.0
     eval_every: int = 20_000  # samples per chunk; a greedy evaluation ends each chunk
     eval_episodes: int = 1000
@@ -140,6 +143,8 @@ def validate_config(c: DQNConfig) -> None:
     for name in ("per_eps", "max_grad_norm", "huber_delta"):
         if not getattr(c, name) > 0:
             raise ValueError(f"invalid {name}={getattr(c, name)}: must be positive")
+    if c.loss not in LOSSES:
+        raise ValueError(f"invalid loss={c.loss!r}: one of {sorted(LOSSES)}")
 
 
 @struct.dataclass
@@ -215,6 +220,14 @@ def td_target(
 
 def huber(x: jax.Array, delta: float) -> jax.Array:
     return optax.huber_loss(x, delta=delta)
+
+
+def squared(x: jax.Array, delta: float) -> jax.Array:
+    del delta
+    return 0.5 * jnp.square(x)
+
+
+LOSSES = {"huber": huber, "squared": squared}
 
 
 @struct.dataclass
@@ -359,7 +372,8 @@ def make_train(
             qmodel.mix,
         )
         td = q_sa - jax.lax.stop_gradient(target)
-        per_example = jnp.mean(huber(td, config.huber_delta).reshape(td.shape[0], -1), axis=1)
+        td_loss = LOSSES[config.loss](td, config.huber_delta)
+        per_example = jnp.mean(td_loss.reshape(td.shape[0], -1), axis=1)
         loss = jnp.mean(weights * per_example)
         if qmodel.penalty is not None:
             penalty = jax.vmap(qmodel.penalty, in_axes=(None, 0, None))

@@ -461,6 +461,14 @@ def decompose(history: jax.Array) -> jax.Array:
     return jnp.concatenate([ego, peds], axis=-1).reshape(*batch, n, 4 * k)
 
 
+def unseen_slots(history: jax.Array, params: CrosswalkParams | None = None) -> jax.Array:
+    """(..., n) bool: the slots that read "absent" in every one of the k stacked observations
+    (absent or hidden all along: the agent cannot tell which). ``history``: (..., k, 2 + 2n)."""
+    scale = (params or CrosswalkParams()).obs_scale[2]
+    y = history[..., 2::2]  # (..., k, n) normalised pedestrian y
+    return jnp.all(y == jnp.float32(ABSENT_Y / scale), axis=-2)
+
+
 # --------------------------------------------------------------------------------------------
 # A rule-based controller (a baseline, and a reference for the learned policies)
 

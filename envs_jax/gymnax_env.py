@@ -18,6 +18,10 @@ Both gymnax APIs are supported:
 
 ``info`` carries ``terminated`` and ``truncated`` as outcome flags, plus the environment's own
 scalar entries that are booleans.
+
+``time_limit="terminate"`` reports the time limit as a termination instead (no bootstrap
+through it), as learners that read gymnax's single ``done`` do; an option for comparisons,
+off by default.
 """
 
 from __future__ import annotations
@@ -37,15 +41,21 @@ def api_version(env: Any) -> str:
     return "1" if hasattr(env, "is_truncated") else "0"
 
 
+TIME_LIMITS = ("truncate", "terminate")
+
+
 class GymnaxEnv(Environment):
     """Wraps one gymnax environment object; ``params`` are its own ``EnvParams``."""
 
-    def __init__(self, env: Any):
+    def __init__(self, env: Any, time_limit: str = "truncate"):
         for method in ("reset_env", "step_env", "observation_space", "action_space"):
             if not hasattr(env, method):
                 raise TypeError(f"{type(env).__name__} is not a gymnax environment: no {method}")
+        if time_limit not in TIME_LIMITS:
+            raise ValueError(f"invalid time_limit={time_limit!r}: one of {TIME_LIMITS}")
         self.env = env
         self.api = api_version(env)
+        self.time_limit = time_limit
 
     def default_params(self):
         return self.env.default_params
@@ -67,6 +77,8 @@ class GymnaxEnv(Environment):
             else:  # no way to tell both apart: the time limit wins
                 terminated = done & ~truncated
         truncated = truncated & ~terminated
+        if self.time_limit == "terminate":
+            terminated, truncated = terminated | truncated, jnp.bool_(False)
         flags = {
             k: v for k, v in info.items() if getattr(v, "dtype", None) == jnp.bool_ and v.ndim == 0
         }
@@ -89,9 +101,12 @@ class GymnaxEnv(Environment):
         return Discrete(int(space.n))
 
 
-def gymnax_env(env: Any, params: Any = None, **make_kwargs) -> tuple[GymnaxEnv, Any]:
+def gymnax_env(
+    env: Any, params: Any = None, time_limit: str = "truncate", **make_kwargs
+) -> tuple[GymnaxEnv, Any]:
     """``(dcjax environment, params)`` from a gymnax environment or its registered name
-    (``gymnax.make(name, **make_kwargs)``); ``params`` default to the environment's own."""
+    (``gymnax.make(name, **make_kwargs)``); ``params`` default to the environment's own.
+    ``time_limit``: "truncate" (default, bootstrapped) or "terminate"."""
     if isinstance(env, str):
         try:
             import gymnax
@@ -99,7 +114,7 @@ def gymnax_env(env: Any, params: Any = None, **make_kwargs) -> tuple[GymnaxEnv, 
             raise ImportError('gymnax is not installed: pip install -e ".[gymnax]"') from err
         env, default = gymnax.make(env, **make_kwargs)
         params = default if params is None else params
-    wrapped = GymnaxEnv(env)
+    wrapped = GymnaxEnv(env, time_limit)
     return wrapped, wrapped.default_params() if params is None else params
 
 

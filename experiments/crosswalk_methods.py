@@ -55,6 +55,10 @@ class CorrectionSettings:
 
     weight: float = 1.0  # the paper's equation; the 2019 training script used 0.1
     delta_init: str = "random"
+    # Which slots max-sum adds: "all" (the authors' code: every unseen slot adds the value of
+    # "no pedestrian seen") or "seen_plus_one" (the seen slots, plus one unseen term when any
+    # slot is unseen). The same values under max-min.
+    fuse_slots: str = "all"
 
     def __post_init__(self):
         if not (isinstance(self.weight, int | float) and math.isfinite(self.weight)):
@@ -63,8 +67,11 @@ class CorrectionSettings:
             raise ValueError(f"invalid weight={self.weight!r}: must be positive")
         if self.delta_init not in ("random", "zero"):
             raise ValueError(f"invalid delta_init={self.delta_init!r}: 'random' or 'zero'")
+        if self.fuse_slots not in FUSE_SLOTS:
+            raise ValueError(f"invalid fuse_slots={self.fuse_slots!r}: one of {FUSE_SLOTS}")
 
 
+FUSE_SLOTS = ("all", "seen_plus_one")
 PAPER_CORRECTION = CorrectionSettings()
 EARLIER_CORRECTION = CorrectionSettings(weight=0.1, delta_init="zero")
 OUTCOMES = ("crash", "success", "timeout")  # every episode ends in exactly one
@@ -86,13 +93,27 @@ def single_model() -> tuple[QModel, dict]:
     return model, network
 
 
-def q_lo(fuse: str):
-    """The fused decomposition as ``q_lo(history, single_params) -> (4,)``."""
+def q_lo(fuse: str, fuse_slots: str = "all"):
+    """The fused decomposition as ``q_lo(history, single_params) -> (4,)``.
+
+    ``fuse_slots="seen_plus_one"``: the seen slots' values plus, when some slot is unseen,
+    one unseen slot's (every unseen slot has the same sub-observation, so the same value);
+    max-min of that is max-min of all slots."""
     single, _ = single_model()
+    if fuse_slots not in FUSE_SLOTS:
+        raise ValueError(f"invalid fuse_slots={fuse_slots!r}: one of {FUSE_SLOTS}")
 
     def value(obs, lo):
         local = lambda x: single.apply(lo, x, None)
-        return corrections.decomposed_q_lo(local, cw.decompose, fuse)(obs)
+        if fuse_slots == "all":
+            return corrections.decomposed_q_lo(local, cw.decompose, fuse)(obs)
+        values = jax.vmap(local)(cw.decompose(obs))  # (n, A)
+        unseen = cw.unseen_slots(obs)  # (n,)
+        one = jnp.arange(unseen.shape[0]) == jnp.argmax(unseen)  # the first unseen slot
+        keep = ~unseen | (one & jnp.any(unseen))
+        if fuse == "sum":
+            return jnp.sum(jnp.where(keep[:, None], values, 0.0), axis=0)
+        return jnp.min(jnp.where(keep[:, None], values, jnp.inf), axis=0)
 
     return value
 
@@ -120,7 +141,7 @@ def model(
         zero = correction.delta_init == "zero"
         delta = mlp_qmodel(obs, len(params.accelerations), hidden, dueling=True, zero_head=zero)
         qmodel = corrections.corrected(
-            q_lo(fuse), delta, weight=correction.weight, lo_params=lo_example
+            q_lo(fuse, correction.fuse_slots), delta, weight=correction.weight, lo_params=lo_example
         )
         network = {
             "hidden": list(hidden),
@@ -128,6 +149,7 @@ def model(
             "zero_head": zero,
             "delta_init": correction.delta_init,
             "fuse": fuse,
+            "fuse_slots": correction.fuse_slots,
             "weight": correction.weight,
             "history": HISTORY,
         }
@@ -203,10 +225,12 @@ def hparams(
 # The decomposition: evaluated, never trained on the full problem
 
 
-def decomposition_evaluator(fuse: str, episodes: int, env: str = cw.DEFAULT_ENV):
+def decomposition_evaluator(
+    fuse: str, episodes: int, env: str = cw.DEFAULT_ENV, fuse_slots: str = "all"
+):
     """Compile once: ``run(key, single_params) -> crossing metrics`` of the fused policy on
     the evaluation configuration."""
-    value = q_lo(fuse)
+    value = q_lo(fuse, fuse_slots)
     params = cw.evaluation(env)
     policy = lambda key, obs, lo: jnp.argmax(value(obs, lo)).astype(jnp.int32)
     run = make_evaluator(history_env(), params, policy, episodes, params.max_steps)
@@ -248,7 +272,12 @@ def load_q(path: Path | str, fuse: str | None = None, env: str | None = None) ->
     if method.endswith("_correction"):
         lo_path = path.parent / config["lo_checkpoint"]
         lo = load_q(lo_path).weights
-    qmodel, _ = model(method, lo, trained_in)
+    recorded = CorrectionSettings(
+        weight=float(network.get("weight", 1.0)),
+        delta_init="zero" if network.get("zero_head") else "random",
+        fuse_slots=network.get("fuse_slots", "all"),
+    )
+    qmodel, _ = model(method, lo, trained_in, recorded)
     params, _ = checkpoint.restore(path, jax.eval_shape(qmodel.init, jax.random.key(0)))
     hyper = None if lo is None else {"w": network["weight"], "lo": lo}
     q = jax.jit(lambda obs: qmodel.apply(params, obs, hyper))

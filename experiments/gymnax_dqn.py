@@ -6,7 +6,9 @@ trains one run per seed (all in one vmapped program), evaluates the greedy polic
 per seed the best and final greedy returns and where the best was reached.
 
 The settings (:data:`SETTINGS`) are chosen for these classic-control tasks and stay theirs:
-the crosswalk and the fisheries keep the paper's.
+the crosswalk and the fisheries keep the paper's. They were picked on CartPole-v1 with seeds
+0-4 at 200k samples, the first of six variants whose best greedy return reached 400 for
+every seed (the others: 1-4 of 5; docs/peers.md).
 """
 
 from __future__ import annotations
@@ -31,20 +33,22 @@ class GymnaxSettings:
     hidden: tuple[int, ...] = (64, 64)
     num_envs: int = 4
     buffer_size: int = 50_000
-    batch_size: int = 64
+    batch_size: int = 128
     train_freq: int = 2  # one update per 2 samples
     train_start: int = 1_000
-    target_update: int = 500  # samples between hard target copies
+    target_update: int = 1_000  # samples between hard target copies
     discount: float = 0.99
     lr: float = 5e-4
-    exploration_fraction: float = 0.2
+    exploration_fraction: float = 0.1
     eps_end: float = 0.05
     max_grad_norm: float = 10.0
     huber_delta: float = 1.0
+    loss: str = "huber"
     prioritized: bool = False
     dueling: bool = False
     eval_every: int = 10_000
     eval_episodes: int = 20
+    time_limit: str = "truncate"  # "terminate": no bootstrap through the time limit
 
     def config(self, total_samples: int, max_steps: int, **overrides) -> dqn.DQNConfig:
         base = dict(
@@ -59,6 +63,7 @@ class GymnaxSettings:
             prioritized=self.prioritized,
             max_grad_norm=self.max_grad_norm,
             huber_delta=self.huber_delta,
+            loss=self.loss,
             eval_every=self.eval_every,
             eval_episodes=self.eval_episodes,
             eval_max_steps=max_steps,
@@ -77,7 +82,7 @@ SETTINGS = GymnaxSettings()
 
 def make_trainer(env_name: str, total_samples: int, settings: GymnaxSettings = SETTINGS, **kw):
     """The DQN program of ``env_name`` (a gymnax id) and its environment."""
-    env, params = gymnax_env(env_name)
+    env, params = gymnax_env(env_name, time_limit=settings.time_limit)
     obs, _ = env.reset(jax.random.key(0), params)
     n_actions = env.action_space(params).n
     qmodel = mlp_qmodel(obs, n_actions, settings.hidden, dueling=settings.dueling)

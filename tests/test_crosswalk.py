@@ -3,6 +3,7 @@ statistical comparison with an independent NumPy reference written here from the
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -582,9 +583,18 @@ def _two_sample_close(a, b, z=4.0):
     return abs(np.mean(a) - np.mean(b)) <= z * se + 1e-9, (np.mean(a), np.mean(b), se)
 
 
-@pytest.mark.parametrize("env_name", ["paper", "released_2019"])
-@pytest.mark.parametrize("config", ["train", "eval"])
-@pytest.mark.parametrize("policy_name", ["accel_0", "accel_2", "rule_based"])
+REFERENCE_CASES = [
+    (env, config, policy)
+    for env in ("paper", "released_2019")
+    for config in ("train", "eval")
+    for policy in ("accel_0", "accel_2", "rule_based")
+    # The paper's appearances are compared slot by slot below: its fixed policies once.
+    if not (env == "paper" and config == "train" and policy != "rule_based")
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("env_name, config, policy_name", REFERENCE_CASES)
 def test_statistically_equal_to_the_numpy_reference(env_name, config, policy_name):
     params = cw.train(env_name) if config == "train" else cw.evaluation(env_name)
     if policy_name == "rule_based":
@@ -666,10 +676,15 @@ def occupancy_statistics(present, y):
     return stats
 
 
+@functools.cache
+def reference_statistics():
+    return occupancy_statistics(*reference_occupancy(3000))
+
+
 def occupancy_differences(params) -> list:
     """The statistics on which the JAX model and the NumPy reference disagree."""
     got = occupancy_statistics(*jax_occupancy(params, 8000)[:2])
-    want = occupancy_statistics(*reference_occupancy(3000))
+    want = reference_statistics()
     return [
         (name, detail)
         for name in want

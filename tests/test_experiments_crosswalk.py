@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 import pytest
 from PIL import Image
 
@@ -62,3 +64,32 @@ def test_render_command(tmp_path, env, capsys):
 def test_render_rejects_unknown_policy(tmp_path):
     with pytest.raises(SystemExit):
         exp.main(["render", "--policy", "accel_3", "--out", str(tmp_path)])
+
+
+def test_fuse_slots_seen_plus_one_adds_one_unseen_term():
+    from experiments import crosswalk_methods as cm
+
+    params = exp.cw.evaluation()
+    hist, _ = exp.history_env().reset(jax.random.key(0), params)
+    # Slots 0 and 1 seen (a pedestrian in the open), the other eight read absent throughout.
+    seen = jnp.array([0.0, 0.5]) / params.obs_scale[3]
+    hist = hist.at[:, 2:].set(jnp.tile(jnp.array([-11.0 / 5, 0.0]), 10))
+    hist = hist.at[:, 2].set(0.4).at[:, 4].set(-0.2).at[:, 3].set(seen[0]).at[:, 5].set(seen[1])
+    assert exp.cw.unseen_slots(hist).tolist() == [False, False] + [True] * 8
+    model, _ = cm.single_model()
+    lo = model.init(jax.random.key(1))
+    local = jax.vmap(lambda x: model.apply(lo, x, None))(exp.cw.decompose(hist))  # (10, 4)
+    all_sum = cm.q_lo("sum")(hist, lo)
+    plus_one = cm.q_lo("sum", "seen_plus_one")(hist, lo)
+    np.testing.assert_allclose(all_sum, local.sum(axis=0), rtol=1e-5)
+    np.testing.assert_allclose(plus_one, local[0] + local[1] + local[2], rtol=1e-5)
+    np.testing.assert_allclose(all_sum - plus_one, 7 * local[2], rtol=1e-4, atol=1e-5)
+    # Under max-min both give the same values.
+    np.testing.assert_allclose(
+        cm.q_lo("min")(hist, lo), cm.q_lo("min", "seen_plus_one")(hist, lo), rtol=1e-6
+    )
+    # With nobody unseen, seen_plus_one is the plain sum.
+    full = hist.at[:, 2::2].set(0.1)
+    np.testing.assert_allclose(
+        cm.q_lo("sum")(full, lo), cm.q_lo("sum", "seen_plus_one")(full, lo), rtol=1e-6
+    )

@@ -207,6 +207,7 @@ def _numbers(report: str) -> str:
     return report.split(reproduce.TIMING)[0]
 
 
+@pytest.mark.slow
 def test_a_killed_run_resumes_to_the_uninterrupted_report(reproduced):
     a, b, killed = reproduced
     assert not killed["report_existed"]
@@ -221,6 +222,7 @@ def test_a_killed_run_resumes_to_the_uninterrupted_report(reproduced):
         assert (a / f"{name}.json").exists() and (a / f"{name}.png").stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_report_structure_and_sane_numbers(reproduced):
     a, _, _ = reproduced
     report = (a / "report.md").read_text()
@@ -281,6 +283,7 @@ def test_report_structure_and_sane_numbers(reproduced):
         assert sum(m["action_share"].values()) == pytest.approx(1.0)
 
 
+@pytest.mark.slow
 def test_every_saved_crosswalk_policy_reloads_and_renders(reproduced, tmp_path):
     a, _, _ = reproduced
     pareto = json.loads((a / "pareto.json").read_text())
