@@ -95,11 +95,21 @@ def test_select_and_epsilon_schedule():
         (dict(per_alpha=-0.1), "per_alpha"),
         (dict(buffer_size=4), "buffer_size"),
         (dict(batch_size=0), "batch_size"),
+        (dict(loss="l1"), "loss"),
     ],
 )
 def test_invalid_config_is_refused_before_compilation(overrides, field):
     with pytest.raises(ValueError, match=f"invalid {field}="):
         small_config(**overrides)
+
+
+def test_the_losses_and_their_gradients():
+    td = jnp.array([0.5, -2.0, 10.0])
+    np.testing.assert_allclose(dqn.squared(td, 1.0), [0.125, 2.0, 50.0])
+    np.testing.assert_allclose(dqn.huber(td, 1.0), [0.125, 1.5, 9.5])
+    grad = jax.grad(lambda x: jnp.sum(dqn.LOSSES["squared"](x, 1.0)))(td)
+    np.testing.assert_allclose(grad, td)  # the squared error's gradient is the TD error
+    assert set(dqn.LOSSES) == {"huber", "squared"}
 
 
 def test_invalid_hparams_are_refused():
