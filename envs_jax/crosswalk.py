@@ -396,7 +396,12 @@ def appear(u, ped_x, ped_y, ped_v, present, no_ped, params: CrosswalkParams):
     slots = jnp.arange(n)
     highest = jnp.max(jnp.where(present, slots, -1))
     enter = ~no_ped & (highest < n - 1) & (u[0] < params.p_birth)
-    new = enter & (slots == highest + 1)
+    return place_newcomer(enter & (slots == highest + 1), u, ped_x, ped_y, ped_v, present, params)
+
+
+def place_newcomer(new, u, ped_x, ped_y, ped_v, present, params: CrosswalkParams):
+    """A newcomer in the slots where ``new`` (n,) is true, at the start of the crosswalk: x
+    uniform on ``ped_x`` from ``u[1]``, speed uniform on (0, ped_start_v_max) from ``u[2]``."""
     x_lo, x_hi = params.ped_x
     ped_x = jnp.where(new, x_lo + (x_hi - x_lo) * u[1], ped_x)
     ped_y = jnp.where(new, jnp.float32(params.ped_y[0]), ped_y)

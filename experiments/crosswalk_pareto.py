@@ -277,7 +277,8 @@ def run(
     base_seed: int = 0,
 ) -> dict:
     preset = preset_for(preset_name, configs, select, env, schedule_seeds, base_seed)
-    timeout_s = cw.evaluation(env).max_steps * cw.evaluation(env).decision_period
+    eval_config = cw.evaluation(env)
+    timeout_s = eval_config.max_steps * eval_config.decision_period
     out.mkdir(parents=True, exist_ok=True)
     path = out / "pareto.json"
     search = sample_configs(preset["configs"])

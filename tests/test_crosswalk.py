@@ -711,26 +711,14 @@ def _mutant_lowest_free_slot(u, ped_x, ped_y, ped_v, present, no_ped, params):
     first_free = jnp.argmin(present)  # the lowest empty slot instead of above the highest
     new = ~no_ped & ~jnp.all(present) & (u[0] < params.p_birth)
     new = new & (jnp.arange(params.max_peds) == first_free)
-    x_lo, x_hi = params.ped_x
-    return (
-        jnp.where(new, x_lo + (x_hi - x_lo) * u[1], ped_x),
-        jnp.where(new, jnp.float32(params.ped_y[0]), ped_y),
-        jnp.where(new, params.ped_start_v_max * u[2], ped_v),
-        present | new,
-    )
+    return cw.place_newcomer(new, u, ped_x, ped_y, ped_v, present, params)
 
 
 def _mutant_top_slot_replaced(u, ped_x, ped_y, ped_v, present, no_ped, params):
     n = params.max_peds
     top = jnp.minimum(jnp.max(jnp.where(present, jnp.arange(n), -1)) + 1, n - 1)
     new = ~no_ped & (u[0] < params.p_birth) & (jnp.arange(n) == top)  # even when occupied
-    x_lo, x_hi = params.ped_x
-    return (
-        jnp.where(new, x_lo + (x_hi - x_lo) * u[1], ped_x),
-        jnp.where(new, jnp.float32(params.ped_y[0]), ped_y),
-        jnp.where(new, params.ped_start_v_max * u[2], ped_v),
-        present | new,
-    )
+    return cw.place_newcomer(new, u, ped_x, ped_y, ped_v, present, params)
 
 
 def _mutant_ignores_no_ped(u, ped_x, ped_y, ped_v, present, no_ped, params):
