@@ -51,7 +51,9 @@ from experiments.common import (  # noqa: E402
     holds_out,
     machine,
     out_dir,
+    non_negative_int,
     positive_int,
+    shifted_seeds,
     use_all_cores,
     write_json,
 )
@@ -173,13 +175,20 @@ def fisheries_cells(preset: dict) -> list[str]:
     return preset.get("fisheries_cells", list(FISHERIES_CELLS))
 
 
-def preset_for(name: str, seeds: int | None = None) -> dict:
+# The ablation draws its seeds under base seed 1, clear of ``experiments.reproduce``'s base
+# seed 0: its default cell is then a second, independent draw of the claims the full run
+# measures (#8's verdict-stability table).
+BASE_SEED = 1
+
+
+def preset_for(name: str, seeds: int | None = None, base_seed: int = BASE_SEED) -> dict:
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}: one of {sorted(PRESETS)}")
     preset = json.loads(json.dumps(PRESETS[name]))
     if seeds is not None:
         preset["seeds"] = seeds
-    return {**preset, "select": "best"}
+    shifted_seeds(base_seed, preset["seeds"])  # refuses a bad base seed
+    return {**preset, "select": "best", "base_seed": base_seed}
 
 
 def _safe(m: dict) -> float:
@@ -191,9 +200,11 @@ def _safe(m: dict) -> float:
 
 
 @holds_out
-def run(out: Path, preset_name: str = "full", seeds: int | None = None) -> dict:
+def run(
+    out: Path, preset_name: str = "full", seeds: int | None = None, base_seed: int = BASE_SEED
+) -> dict:
     """Run (or resume) every cell; returns the payload of ``ablation.json``."""
-    preset = preset_for(preset_name, seeds)
+    preset = preset_for(preset_name, seeds, base_seed)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "ablation.json"
     done: dict = {}
@@ -203,7 +214,7 @@ def run(out: Path, preset_name: str = "full", seeds: int | None = None) -> dict:
             done = old["sweeps"]
         else:
             print(f"{path}: written with other settings; starting over")
-    run_seeds = list(range(preset["seeds"]))
+    run_seeds = shifted_seeds(base_seed, preset["seeds"])
     settings = [{"seed": s} for s in run_seeds]
     tags = [f"seed{s}" for s in run_seeds]
     t_start = time.perf_counter()
@@ -230,9 +241,12 @@ def run(out: Path, preset_name: str = "full", seeds: int | None = None) -> dict:
         t0 = time.perf_counter()
         result = run_sweep(trainer, run_seeds, hp, settings, out, name, mode="vmap")
         flat, selected, scored = chosen_metrics(
-            result, trainer, eval_params, "best", preset["episodes"], hp
+            result, trainer, eval_params, "best", preset["episodes"], hp, base_seed
         )
-        extra = [{**(extra[i] if extra else {}), "selected": selected[i]} for i in run_seeds]
+        extra = [
+            {**(extra[i] if extra else {}), "selected": selected[i]}
+            for i in range(len(run_seeds))
+        ]
         paths = save_policies(result, trainer, settings, out, name, network, extra, tags, flat)
         discard_state(out, name)
         done[name] = {
@@ -283,8 +297,8 @@ def run(out: Path, preset_name: str = "full", seeds: int | None = None) -> dict:
             fuse = cm.FUSIONS[fusion]
             evaluate = cm.decomposition_evaluator(fuse, preset["episodes"], env, cell.fuse_slots)
             per_seed = []
-            for i in range(len(run_seeds)):
-                m = evaluate(jax.random.fold_in(jax.random.key(7), run_seeds[i]), lo[i])
+            for seed, lo_i in zip(run_seeds, lo, strict=True):
+                m = evaluate(jax.random.fold_in(jax.random.key(7), seed), lo_i)
                 per_seed.append({**m, "safe": _safe(m)})
             done[name] = {
                 "method": fusion,
@@ -308,7 +322,7 @@ def run(out: Path, preset_name: str = "full", seeds: int | None = None) -> dict:
                 cell.timeout_terminal,
             )
             hp = sweep.stack(
-                [cm.hparams(*SCHEDULES[method], lo[i], cell.correction) for i in run_seeds]
+                [cm.hparams(*SCHEDULES[method], lo_i, cell.correction) for lo_i in lo]
             )
             _, network = cm.model(method, lo[0], env, cell.correction)
             learned(
@@ -576,9 +590,15 @@ def main(argv=None) -> None:
     parser.add_argument("--quick", action="store_true", help="the quick preset (minutes)")
     parser.add_argument("--preset", choices=sorted(PRESETS), default=None, help="overrides --quick")
     parser.add_argument("--seeds", type=positive_int, default=None, help="seeds per cell")
+    parser.add_argument(
+        "--base-seed",
+        type=non_negative_int,
+        default=BASE_SEED,
+        help=f"shifts every seed (default {BASE_SEED}, clear of reproduce's default 0)",
+    )
     args = parser.parse_args(argv)
     preset = args.preset or ("quick" if args.quick else "full")
-    payload = run(args.out, preset, args.seeds)
+    payload = run(args.out, preset, args.seeds, args.base_seed)
     print((args.out / "ablation.md").read_text())
     print(f"wrote {args.out / 'ablation.json'} ({payload['wall_time_s'] / 60:.1f} min)")
 

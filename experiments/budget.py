@@ -45,6 +45,7 @@ from experiments.common import (  # noqa: E402
     machine,
     mean_stderr,
     out_dir,
+    shifted_seeds,
     use_all_cores,
     write_json,
 )
@@ -109,8 +110,7 @@ def preset_for(
         raise ValueError(f"unknown preset {name!r}: one of {sorted(PRESETS)}")
     check_select(select)
     cw.env_facts(env)
-    if not isinstance(base_seed, int) or base_seed < 0:
-        raise ValueError(f"invalid base_seed={base_seed!r}: needs an int >= 0")
+    shifted_seeds(base_seed, 0)  # refuses a bad base seed
     preset = {
         **json.loads(json.dumps(PRESETS[name])),
         "select": select,
@@ -152,7 +152,7 @@ def run(
             results = old["results"]
         else:
             print(f"{path}: written with other settings; starting over")
-    seeds = [1000 * base_seed + i for i in range(preset["seeds"])]
+    seeds = shifted_seeds(base_seed, preset["seeds"])
     settings = [{"seed": s} for s in seeds]
 
     def save():

@@ -119,6 +119,20 @@ def command(main):
     return run
 
 
+SEED_STRIDE = 1000  # base seeds K and K + 1 never share a run seed below this many runs
+
+
+def shifted_seeds(base_seed: int, count: int, offset: int = 0) -> list[int]:
+    """The run seeds of a command under ``base_seed``: ``1000 * base_seed + offset + i``. A new
+    base seed shifts every run clear of the last one's (and of the held-out seeds 100-104 that
+    chose lambda, since base seed 0 uses fewer than 100)."""
+    if isinstance(base_seed, bool) or not isinstance(base_seed, int) or base_seed < 0:
+        raise ValueError(f"invalid base_seed={base_seed!r}: needs an int >= 0")
+    if offset + count > SEED_STRIDE:
+        raise ValueError(f"{offset + count} runs exceed the {SEED_STRIDE} seeds of a base seed")
+    return [SEED_STRIDE * base_seed + offset + i for i in range(count)]
+
+
 def _int_at_least(text: str, low: int, what: str) -> int:
     try:
         value = int(text)

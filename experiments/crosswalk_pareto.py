@@ -52,6 +52,7 @@ from experiments.common import (  # noqa: E402
     machine,
     out_dir,
     positive_int,
+    shifted_seeds,
     use_all_cores,
     write_json,
 )
@@ -147,8 +148,7 @@ def preset_for(
         preset["configs"] = configs
     if schedule_seeds is not None:
         preset["schedule_seeds"] = schedule_seeds
-    if not isinstance(base_seed, int) or base_seed < 0:
-        raise ValueError(f"invalid base_seed={base_seed!r}: needs an int >= 0")
+    shifted_seeds(base_seed, 0)  # refuses a bad base seed
     return {**preset, "select": select, "env": env, "base_seed": base_seed}
 
 
@@ -157,8 +157,8 @@ def run_grid(preset: dict) -> list[tuple[int, int, int]]:
     are ``1000 * base_seed + k * schedule_seeds + s``: a new base seed shifts every run while
     the schedules stay the draw of ``SEARCH_SEED``."""
     per = preset["schedule_seeds"]
-    shift = 1000 * preset.get("base_seed", 0)
-    return [(k, s, shift + k * per + s) for k in range(preset["configs"]) for s in range(per)]
+    seeds = shifted_seeds(preset.get("base_seed", 0), preset["configs"] * per)
+    return [(k, s, seeds[k * per + s]) for k in range(preset["configs"]) for s in range(per)]
 
 
 def _curve(metrics: dict, i: int) -> dict:

@@ -47,7 +47,13 @@ from dcjax.evaluate import fixed_or_random_policy, make_evaluator, switch_policy
 from dcjax.networks import per_agent_qmodel, zero_params  # noqa: E402
 from envs_jax.fisheries import Fisheries, multi_boat, single_boat  # noqa: E402
 from envs_jax.wrappers import GlobalReward  # noqa: E402
-from experiments.common import holds_out, machine, mean_stderr, write_json  # noqa: E402
+from experiments.common import (  # noqa: E402
+    holds_out,
+    machine,
+    mean_stderr,
+    shifted_seeds,
+    write_json,
+)
 from experiments.fisheries import chosen_scores  # noqa: E402
 from experiments.training import (  # noqa: E402
     check_select,
@@ -271,10 +277,8 @@ def figure(
     env, params = Fisheries(), multi_boat()
     n, n_actions = params.n_boats, len(params.actions)
     obs0, _ = env.reset(jax.random.key(0), params)
-    if not isinstance(base_seed, int) or base_seed < 0:
-        raise ValueError(f"invalid base_seed={base_seed!r}: needs an int >= 0")
+    run_seeds = shifted_seeds(base_seed, preset["seeds"])
     key = jax.random.fold_in(jax.random.key(2026), base_seed)
-    run_seeds = [1000 * base_seed + i for i in range(preset["seeds"])]
     if set(run_seeds) & set(SELECTION_SEEDS):
         raise ValueError(f"seeds {run_seeds} overlap the held-out seeds {SELECTION_SEEDS}")
 
