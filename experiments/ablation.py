@@ -50,8 +50,8 @@ from experiments.common import (  # noqa: E402
     command,
     holds_out,
     machine,
-    out_dir,
     non_negative_int,
+    out_dir,
     positive_int,
     shifted_seeds,
     use_all_cores,
@@ -244,8 +244,7 @@ def run(
             result, trainer, eval_params, "best", preset["episodes"], hp, base_seed
         )
         extra = [
-            {**(extra[i] if extra else {}), "selected": selected[i]}
-            for i in range(len(run_seeds))
+            {**(extra[i] if extra else {}), "selected": selected[i]} for i in range(len(run_seeds))
         ]
         paths = save_policies(result, trainer, settings, out, name, network, extra, tags, flat)
         discard_state(out, name)
@@ -321,9 +320,7 @@ def run(
                 cell.correction,
                 cell.timeout_terminal,
             )
-            hp = sweep.stack(
-                [cm.hparams(*SCHEDULES[method], lo_i, cell.correction) for lo_i in lo]
-            )
+            hp = sweep.stack([cm.hparams(*SCHEDULES[method], lo_i, cell.correction) for lo_i in lo])
             _, network = cm.model(method, lo[0], env, cell.correction)
             learned(
                 name,

@@ -1,0 +1,172 @@
+"""dcjax.policy_evaluation: TD and Monte Carlo estimates of Q^pi against the exact answer of a
+small MDP with real terminations and a stochastic policy."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+
+from dcjax import policy_evaluation as pe
+from dcjax.networks import QModel
+from envs_jax.core import Box, Discrete, Environment
+
+S, A, GAMMA = 4, 3, 0.9
+_rng = np.random.default_rng(3)
+P = _rng.dirichlet(np.ones(S), size=(S, A))  # (s, a, s')
+R = _rng.uniform(0.0, 1.0, size=(S, A))
+END = _rng.uniform(0.05, 0.4, size=(S, A))  # probability that (s, a) terminates the episode
+PI = _rng.dirichlet(np.ones(A), size=S)  # the evaluated policy pi(a | s), stochastic
+
+
+def exact_q_pi(pi=PI, terminations=True) -> np.ndarray:
+    """Solve Q = R + gamma (1 - END) P Pi Q exactly (a linear system of S * A unknowns)."""
+    go_on = (1.0 - END) if terminations else np.ones_like(END)
+    # M[(s,a), (s',a')] = gamma * go_on[s,a] * P[s,a,s'] * pi[s',a']
+    m = GAMMA * (go_on[..., None, None] * P[..., None] * pi[None, None]).reshape(S * A, S * A)
+    return np.linalg.solve(np.eye(S * A) - m, R.reshape(-1)).reshape(S, A)
+
+
+def exact_q_star() -> np.ndarray:
+    q = np.zeros((S, A))
+    for _ in range(3000):
+        q = R + GAMMA * (1.0 - END) * (P @ q.max(axis=1))
+    return q
+
+
+@struct.dataclass
+class Params:
+    horizon: int = 500
+
+
+class EndingMDP(Environment):
+    """One-hot observations; (s, a) ends the episode with probability END[s, a]."""
+
+    def reset(self, key, params):
+        s = jax.random.randint(key, (), 0, S)
+        return jax.nn.one_hot(s, S), (s, jnp.int32(0))
+
+    def step(self, key, state, action, params):
+        s, t = state
+        k_next, k_end = jax.random.split(key)
+        s2 = jax.random.choice(k_next, S, p=jnp.asarray(P, jnp.float32)[s, action])
+        terminated = jax.random.uniform(k_end) < jnp.asarray(END, jnp.float32)[s, action]
+        t = t + 1
+        truncated = (t >= params.horizon) & ~terminated
+        reward = jnp.asarray(R, jnp.float32)[s, action]
+        return jax.nn.one_hot(s2, S), (s2, t), reward, terminated, truncated, {}
+
+    def observation_space(self, params):
+        return Box(0.0, 1.0, (S,))
+
+    def action_space(self, params):
+        return Discrete(A)
+
+
+def policy(key, obs):
+    return jax.random.choice(key, A, p=jnp.asarray(PI, jnp.float32)[jnp.argmax(obs)])
+
+
+def table() -> QModel:
+    return QModel(
+        init=lambda key: {"table": jnp.zeros((S, A))},
+        apply=lambda params, obs, hyper=None: obs @ params["table"],
+    )
+
+
+CONFIG = pe.EvaluationConfig(
+    total_samples=64_000,
+    num_envs=16,
+    buffer_size=20_000,
+    batch_size=64,
+    train_freq=4,
+    train_start=1_000,
+    target_update=400,
+    discount=GAMMA,
+    lr=0.01,
+    explore=0.3,
+    max_grad_norm=float("inf"),
+    huber_delta=100.0,  # a table: plain squared TD, no clipping of large errors
+)
+# Measured (keys of seeds 0-2): max |error| 0.060, 0.060, 0.077 against the exact Q^pi, whose
+# entries lie in [1.0, 2.0]; Q* is 0.50 away and the Q^pi that ignores terminations 3.53. The
+# learner mutated to a max target ended 0.53-0.59 away, to ignore terminations 3.52.
+TOLERANCE = 0.12
+
+
+@pytest.fixture(scope="module")
+def td_estimates():
+    run = pe.make_policy_evaluation(CONFIG, EndingMDP(), table(), Params(), policy).run
+    params, metrics = jax.jit(jax.vmap(run))(jax.random.split(jax.random.key(0), 3))
+    return np.asarray(params["table"]), metrics
+
+
+def test_the_reference_tells_q_pi_from_its_mutants():
+    q_pi = exact_q_pi()
+    assert np.max(np.abs(exact_q_star() - q_pi)) > 3 * TOLERANCE  # a max target, not pi's
+    assert np.max(np.abs(exact_q_pi(terminations=False) - q_pi)) > 3 * TOLERANCE
+
+
+@pytest.mark.slow
+def test_td_policy_evaluation_recovers_q_pi(td_estimates):
+    tables, metrics = td_estimates
+    errors = np.max(np.abs(tables - exact_q_pi()[None]), axis=(1, 2))
+    assert np.all(errors < TOLERANCE), errors
+    assert np.all(np.asarray(metrics["loss"])[:, -1] > 0)  # it trained
+    assert metrics["loss"].shape == (3, CONFIG.steps)
+
+
+def test_monte_carlo_q_matches_the_exact_values():
+    env, params = EndingMDP(), Params()
+    q_pi = exact_q_pi()
+    for s in range(S):
+        state = (jnp.int32(s), jnp.int32(0))
+        obs = jax.nn.one_hot(s, S)
+        key = jax.random.key(10 + s)
+        mean, stderr = pe.monte_carlo_q(env, params, policy, key, state, obs, 4000, 120, GAMMA)
+        # 120 steps: the chance of still running is below 0.95^120 ~ 0.2%, times |R| <= 1.
+        z = np.abs(np.asarray(mean) - q_pi[s]) / np.asarray(stderr)
+        assert np.all(z < 4.5), (s, mean, q_pi[s], stderr)
+
+
+def test_policy_evaluation_is_deterministic():
+    cfg = pe.EvaluationConfig(total_samples=2_000, train_start=200, num_envs=8, discount=GAMMA)
+    run = jax.jit(pe.make_policy_evaluation(cfg, EndingMDP(), table(), Params(), policy).run)
+    a, _ = run(jax.random.key(5))
+    b, _ = run(jax.random.key(5))
+    np.testing.assert_array_equal(np.asarray(a["table"]), np.asarray(b["table"]))
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("total_samples", 0),
+        ("num_envs", 6),  # not a multiple of train_freq
+        ("total_samples", 1_001),  # not a multiple of num_envs
+        ("lr", float("nan")),
+        ("lr", float("inf")),
+        ("discount", 1.5),
+        ("explore", float("nan")),
+        ("explore", -0.1),
+        ("max_grad_norm", 0.0),
+        ("huber_delta", float("nan")),
+        ("batch_size", True),
+    ],
+)
+def test_config_refuses_bad_values_naming_the_field(field, value):
+    kw = {"total_samples": 1_024, field: value}
+    with pytest.raises(ValueError, match=field if field != "total_samples" or value else "total"):
+        pe.EvaluationConfig(**kw)
+
+
+def test_needs_a_discrete_action_space():
+    class Boats(EndingMDP):
+        def action_space(self, params):
+            from envs_jax.core import MultiDiscrete
+
+            return MultiDiscrete(2, 3)
+
+    with pytest.raises(ValueError, match="Discrete"):
+        pe.make_policy_evaluation(CONFIG, Boats(), table(), Params(), policy)
