@@ -54,13 +54,16 @@ class EvaluationConfig:
     explore: float = 0.1  # behaviour: a uniformly random action with this probability
     max_grad_norm: float = 10.0
     huber_delta: float = 1.0
+    # Keep the parameters every this many samples (0: only at the end). Nothing here depends
+    # on the run's length (no schedule), so the snapshot at b samples is the run of b samples.
+    snapshot_every: int = 0
 
     def __post_init__(self):
         for name in ("total_samples", "num_envs", "buffer_size", "batch_size", "train_freq"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"invalid {name}={value!r}: needs an int >= 1")
-        for name in ("train_start", "target_update"):
+        for name in ("train_start", "target_update", "snapshot_every"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"invalid {name}={value!r}: needs an int >= 0")
@@ -74,6 +77,16 @@ class EvaluationConfig:
                 f"invalid total_samples={self.total_samples}: needs a multiple of num_envs="
                 f"{self.num_envs}"
             )
+        if self.total_samples % self.segment:
+            raise ValueError(
+                f"invalid snapshot_every={self.snapshot_every}: total_samples="
+                f"{self.total_samples} needs to be a multiple of it"
+            )
+        if self.segment % self.num_envs:
+            raise ValueError(
+                f"invalid snapshot_every={self.snapshot_every}: needs a multiple of num_envs="
+                f"{self.num_envs}"
+            )
         for name in ("discount", "explore"):
             _check_number(self, name, lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
         for name in ("lr", "huber_delta"):
@@ -82,8 +95,17 @@ class EvaluationConfig:
         _check_number(self, "max_grad_norm", lambda v: v > 0.0, "> 0 (inf: no clipping)")
 
     @property
-    def steps(self) -> int:
-        return self.total_samples // self.num_envs
+    def segment(self) -> int:
+        """Samples between snapshots."""
+        return self.snapshot_every or self.total_samples
+
+    @property
+    def num_snapshots(self) -> int:
+        return self.total_samples // self.segment
+
+    @property
+    def snapshot_samples(self) -> list[int]:
+        return [self.segment * (i + 1) for i in range(self.num_snapshots)]
 
     @property
     def updates_per_step(self) -> int:
@@ -99,13 +121,17 @@ def _check_number(config, name: str, ok, bound: str) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class PolicyEvaluation:
-    """``run(key) -> (params, metrics)``: the Q-model's parameters (a tree) after
-    ``total_samples`` samples, and per vector step the mean loss (``loss``, 0 before
-    ``train_start``) and the behaviour's mean reward (``reward``). Jittable and vmappable over
-    keys (seeds)."""
+    """``run(key) -> (params, metrics)``: the Q-model's parameters (a tree, each leaf with a
+    leading axis of ``config.num_snapshots``: the parameters at ``config.snapshot_samples``)
+    and per segment the mean loss (``loss``, over the updates made) and the behaviour's mean
+    reward per sample (``reward``). ``init(key) -> carry`` and ``segment(carry) -> (carry,
+    (flat params, metrics))`` are the same computation split for a progress bar. All three are
+    jittable and vmappable over keys (seeds)."""
 
     config: EvaluationConfig
     run: Callable[[jax.Array], tuple[Any, dict]]
+    init: Callable[[jax.Array], Any]
+    segment: Callable[[Any], tuple[Any, tuple[jax.Array, dict]]]
     unravel: Callable[[jax.Array], Any]
 
 
@@ -189,10 +215,22 @@ def make_policy_evaluation(
         else:
             copy = jnp.bool_(True)
         target = jnp.where(copy, flat, target)
-        metrics = {"loss": jnp.where(active, jnp.mean(losses), 0.0), "reward": jnp.mean(reward)}
+        metrics = {
+            "loss": jnp.where(active, jnp.sum(losses), 0.0),
+            "updates": jnp.where(active, config.updates_per_step, 0),
+            "reward": jnp.mean(reward),
+        }
         return (flat, target, opt_state, buffer, env_state, next_obs, samples, key), metrics
 
-    def run(key):
+    def segment(carry):
+        carry, m = jax.lax.scan(step, carry, None, length=config.segment // n)
+        metrics = {
+            "loss": jnp.sum(m["loss"]) / jnp.maximum(jnp.sum(m["updates"]), 1),
+            "reward": jnp.mean(m["reward"]),
+        }
+        return carry, (carry[0], metrics)
+
+    def init(key):
         k_init, k_env, key = jax.random.split(key, 3)
         flat, _ = ravel_pytree(qmodel.init(k_init))
         obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(
@@ -207,11 +245,15 @@ def make_policy_evaluation(
             "terminated": jnp.float32(0.0),
         }
         buffer = replay.init(example, config.buffer_size)
-        carry = (flat, flat, optimizer.init(flat), buffer, env_state, obs, jnp.int32(0), key)
-        carry, metrics = jax.lax.scan(step, carry, None, length=config.steps)
-        return unravel(carry[0]), metrics
+        return (flat, flat, optimizer.init(flat), buffer, env_state, obs, jnp.int32(0), key)
 
-    return PolicyEvaluation(config=config, run=run, unravel=unravel)
+    def run(key):
+        _, (flats, metrics) = jax.lax.scan(
+            lambda c, _: segment(c), init(key), None, length=config.num_snapshots
+        )
+        return jax.vmap(unravel)(flats), metrics
+
+    return PolicyEvaluation(config=config, run=run, init=init, segment=segment, unravel=unravel)
 
 
 def monte_carlo_q(

@@ -11,6 +11,12 @@
   layer initialised randomly); ``w = 0.1`` and a zero output layer (training starts at the
   decomposition's policy) were this project's earlier settings, from the 2019 scripts.
 * ``vdn``: a shared 64-32-32 network over the slots, mean-mixed, trained end to end.
+* ``controller_qpi``: the rule-based controller's action values ``Q^pi`` (a dueling 4 x 32
+  network on the history, as DQN's), estimated by TD policy evaluation of its own episodes
+  with 10% random actions (:func:`controller_evaluation`); as a policy, its greedy action is
+  one policy-improvement step on the controller.
+* ``controller_correction``: ``Q^pi + w * delta``, the correction of that frozen estimate,
+  built like the decompositions' corrections (beyond the paper: its pitch, never shown).
 
 Every function takes the environment preset ``env`` (``envs_jax.crosswalk.ENVS``; default
 ``paper``). Every trained network is saved with ``method``, ``network`` and ``env`` in its
@@ -30,6 +36,7 @@ import jax
 import jax.numpy as jnp
 
 from dcjax import checkpoint, corrections, dqn, vdn
+from dcjax import policy_evaluation as pe
 from dcjax.evaluate import make_evaluator
 from dcjax.networks import QModel, mlp_qmodel
 from envs_jax import crosswalk as cw
@@ -76,7 +83,16 @@ PAPER_CORRECTION = CorrectionSettings()
 EARLIER_CORRECTION = CorrectionSettings(weight=0.1, delta_init="zero")
 OUTCOMES = ("crash", "success", "timeout")  # every episode ends in exactly one
 NUM_ENVS = 16
-TRAINED = ("dqn", "single", "maxsum_correction", "maxmin_correction", "vdn")
+TRAINED = (
+    "dqn",
+    "single",
+    "maxsum_correction",
+    "maxmin_correction",
+    "vdn",
+    "controller_qpi",
+    "controller_correction",
+)
+CORRECTIONS = ("maxsum_correction", "maxmin_correction", "controller_correction")
 LABELS = {
     "dqn": "DQN",
     "single": "single pedestrian",
@@ -85,7 +101,26 @@ LABELS = {
     "maxsum_correction": "max-sum + correction",
     "maxmin_correction": "max-min + correction",
     "vdn": "VDN",
+    "controller": "rule-based controller",
+    "controller_qpi": "controller Q^pi (greedy)",
+    "controller_correction": "controller + correction",
 }
+# The policy evaluation of the controller: the crosswalk learner's settings where they apply
+# (Adam 1e-4, batch 32, one update per 4 samples, target every 5000, start at 10k, discount
+# 0.99); a 100k replay, since the data come from one fixed behaviour; 10% random actions so
+# that every action is tried from the states the controller visits.
+CONTROLLER_EVALUATION = dict(
+    num_envs=NUM_ENVS,
+    buffer_size=100_000,
+    batch_size=32,
+    train_freq=4,
+    train_start=10_000,
+    target_update=5_000,
+    discount=0.99,
+    lr=1e-4,
+    explore=0.1,
+    max_grad_norm=10.0,
+)
 
 
 def single_model() -> tuple[QModel, dict]:
@@ -132,24 +167,28 @@ def model(
         _, qmodel, network = network_for(params, dqn.CROSSWALK_HIDDEN["dqn"])
     elif method == "single":
         qmodel, network = single_model()
-    elif method in ("maxsum_correction", "maxmin_correction"):
+    elif method == "controller_qpi":
+        _, qmodel, network = network_for(params, dqn.CROSSWALK_HIDDEN["dqn"])
+    elif method in CORRECTIONS:
         if lo_example is None:
-            raise ValueError(f"{method} needs the single network's parameters (lo_example)")
-        fuse = FUSIONS[method.removesuffix("_correction")]
+            raise ValueError(f"{method} needs the frozen low-fidelity parameters (lo_example)")
         hidden = dqn.CROSSWALK_HIDDEN["correction"]
         obs = example_observation(params)
         zero = correction.delta_init == "zero"
         delta = mlp_qmodel(obs, len(params.accelerations), hidden, dueling=True, zero_head=zero)
-        qmodel = corrections.corrected(
-            q_lo(fuse, correction.fuse_slots), delta, weight=correction.weight, lo_params=lo_example
-        )
+        if method == "controller_correction":
+            prior, fusion = controller_q_lo(), {"prior": "controller_qpi"}
+        else:
+            fuse = FUSIONS[method.removesuffix("_correction")]
+            prior = q_lo(fuse, correction.fuse_slots)
+            fusion = {"fuse": fuse, "fuse_slots": correction.fuse_slots}
+        qmodel = corrections.corrected(prior, delta, weight=correction.weight, lo_params=lo_example)
         network = {
             "hidden": list(hidden),
             "dueling": True,
             "zero_head": zero,
             "delta_init": correction.delta_init,
-            "fuse": fuse,
-            "fuse_slots": correction.fuse_slots,
+            **fusion,
             "weight": correction.weight,
             "history": HISTORY,
         }
@@ -160,6 +199,45 @@ def model(
     else:
         raise ValueError(f"unknown method {method!r}: one of {TRAINED}")
     return qmodel, {**network, "method": method, "env": env}
+
+
+def controller_q_lo():
+    """The controller's estimated action values as ``q_lo(history, qpi_params) -> (4,)``."""
+    qpi, _ = model("controller_qpi")
+    return lambda obs, lo: qpi.apply(lo, obs, None)
+
+
+def controller_policy(env: str = cw.DEFAULT_ENV):
+    """The rule-based controller as ``(key, history) -> action`` on the training
+    configuration (it reads the latest observation only; its settings are the defaults of
+    ``envs_jax.crosswalk.RuleBasedController``, never tuned on this environment's episodes)."""
+    controller, params = cw.RuleBasedController(), cw.train(env)
+    return lambda key, obs: controller(obs, params)
+
+
+def controller_evaluation(
+    samples: int, env: str = cw.DEFAULT_ENV, snapshot_every: int = 0, **overrides
+) -> pe.PolicyEvaluation:
+    """TD policy evaluation of the controller on the training configuration (time-outs
+    bootstrapped), keeping ``controller_qpi``'s parameters every ``snapshot_every`` samples."""
+    config = pe.EvaluationConfig(
+        total_samples=samples,
+        snapshot_every=snapshot_every,
+        **{**CONTROLLER_EVALUATION, **overrides},
+    )
+    qmodel, _ = model("controller_qpi", None, env)
+    return pe.make_policy_evaluation(
+        config, history_env(), qmodel, cw.train(env), controller_policy(env)
+    )
+
+
+def evaluation_overrides(preset: dict) -> dict:
+    """The controller evaluation's settings that an experiment preset changes: its number of
+    environments, and those of its learner overrides that policy evaluation has (a test
+    preset's smaller buffer and earlier start)."""
+    fields = {f.name for f in dataclasses.fields(pe.EvaluationConfig)}
+    learner = {k: v for k, v in preset.get("learner", {}).items() if k in fields}
+    return {**learner, "num_envs": preset.get("num_envs", NUM_ENVS)}
 
 
 def problem(method: str, config: str, env: str = cw.DEFAULT_ENV, **overrides):
@@ -230,7 +308,18 @@ def decomposition_evaluator(
 ):
     """Compile once: ``run(key, single_params) -> crossing metrics`` of the fused policy on
     the evaluation configuration."""
-    value = q_lo(fuse, fuse_slots)
+    return value_evaluator(q_lo(fuse, fuse_slots), episodes, env)
+
+
+def controller_qpi_evaluator(episodes: int, env: str = cw.DEFAULT_ENV):
+    """Compile once: ``run(key, qpi_params) -> crossing metrics`` of the greedy policy on the
+    controller's estimated Q^pi (one policy-improvement step on the controller)."""
+    return value_evaluator(controller_q_lo(), episodes, env)
+
+
+def value_evaluator(value, episodes: int, env: str = cw.DEFAULT_ENV):
+    """Compile once: ``run(key, lo) -> crossing metrics`` of ``argmax value(history, lo)``,
+    a frozen value's greedy policy, on the evaluation configuration."""
     params = cw.evaluation(env)
     policy = lambda key, obs, lo: jnp.argmax(value(obs, lo)).astype(jnp.int32)
     run = make_evaluator(history_env(), params, policy, episodes, params.max_steps)

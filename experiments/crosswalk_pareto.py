@@ -43,6 +43,7 @@ import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from dcjax import checkpoint, dqn, sweep  # noqa: E402
+from dcjax.evaluate import make_evaluator  # noqa: E402
 from dcjax.networks import zero_params  # noqa: E402
 from envs_jax import crosswalk as cw  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
@@ -56,7 +57,8 @@ from experiments.common import (  # noqa: E402
     use_all_cores,
     write_json,
 )
-from experiments.crosswalk import chosen_metrics  # noqa: E402
+from experiments.controller_values import controller_values  # noqa: E402
+from experiments.crosswalk import chosen_metrics, crossing_metrics  # noqa: E402
 from experiments.training import (  # noqa: E402
     SELECT_HELP,
     SELECTIONS,
@@ -321,14 +323,22 @@ def run(
     # compile in the background while the single networks train.
     model, _ = cm.single_model()
     blank = zero_params(model)  # also the template of the single networks' checkpoints
+    blank_qpi = zero_params(cm.model("controller_qpi")[0])
     samples_of = {
         "single": preset["single"],
         "maxsum_correction": preset["correction"],
         "maxmin_correction": preset["correction"],
         "dqn": preset["dqn"],
+        "controller_correction": preset["correction"],
     }
+    placeholder = {"controller_correction": blank_qpi}
     trainers = {
-        m: cm.trainer(m, cm.learner_config(preset, n), blank if "correction" in m else None, env)
+        m: cm.trainer(
+            m,
+            cm.learner_config(preset, n),
+            placeholder.get(m, blank) if m in cm.CORRECTIONS else None,
+            env,
+        )
         for m, n in samples_of.items()
     }
 
@@ -344,10 +354,12 @@ def run(
         m: sweep.compile_ahead(
             trainers[m],
             sweep.run_keys(seeds),
-            stacked_hparams([blank] * len(seeds) if "correction" in m else None),
+            stacked_hparams(
+                [placeholder.get(m, blank)] * len(seeds) if m in cm.CORRECTIONS else None
+            ),
             "vmap",
         )
-        for m in ("maxsum_correction", "maxmin_correction", "dqn")
+        for m in ("maxsum_correction", "maxmin_correction", "dqn", "controller_correction")
         if m not in methods
     }
 
@@ -439,9 +451,71 @@ def run(
             train(method, lo, frozen)
     if "dqn" not in methods:
         train("dqn")
+    controller(out, preset, env, methods, seeds, settings, save, train)
     payload = save()
     plot(payload, out / "pareto.png")
     return payload
+
+
+def controller(out, preset, env, methods, seeds, settings, save, train) -> None:
+    """Beyond the paper: the rule-based controller itself (one fixed policy, scored on each
+    run's own new episodes, so its spread is the episodes' noise), the greedy policy of its
+    Q^pi (evaluated for ``preset["single"]`` samples, the single network's budget, one
+    evaluation per run) and the correction of that Q^pi with each run's sampled schedule."""
+    key = jax.random.key(2020)
+    episodes = preset["episodes"]
+
+    def scored_runs(method, evaluate, lo, samples, checkpoints=None):
+        runs = []
+        for i in tqdm(range(len(seeds)), desc=f"pareto_{method}"):
+            metrics = evaluate(jax.random.fold_in(key, seeds[i]), None if lo is None else lo[i])
+            runs.append(
+                {
+                    "method": method,
+                    **settings[i],
+                    "seed": seeds[i],
+                    "samples": samples,
+                    **{m: metrics[m] for m in ("crash", "success", "timeout", "time_to_cross")},
+                    **({} if checkpoints is None else {"checkpoint": checkpoints[i]}),
+                }
+            )
+        return runs
+
+    if "controller" not in methods:
+        t0 = time.perf_counter()
+        params = cw.evaluation(env)
+        policy = cm.controller_policy(env)
+        run = make_evaluator(
+            cm.history_env(), params, lambda k, o, _: policy(k, o), episodes, params.max_steps
+        )
+        evaluate = lambda k, _: crossing_metrics(run(k), params)
+        runs = scored_runs("controller", evaluate, None, 0)
+        wall = time.perf_counter() - t0
+        methods["controller"] = {"runs": runs, "wall_time_s": wall, "samples_per_run": 0}
+        save()
+    if "controller_qpi" in methods and "controller_correction" in methods:
+        return
+    samples = preset["single"]
+    values = controller_values(
+        out, "pareto_controller_qpi", seeds, samples, 0, env, **cm.evaluation_overrides(preset)
+    )
+    qpi = values.params(out, samples)
+    if "controller_qpi" not in methods:
+        t0 = time.perf_counter()
+        evaluate = cm.controller_qpi_evaluator(episodes, env)
+        runs = scored_runs("controller_qpi", evaluate, qpi, samples, values.checkpoints[samples])
+        wall = values.wall_time_s + time.perf_counter() - t0
+        for r in runs:
+            r["wall_time_s"] = wall / len(runs)
+        methods["controller_qpi"] = {"runs": runs, "wall_time_s": wall, "samples_per_run": samples}
+        save()
+    if "controller_correction" not in methods:
+        frozen = [{"lo_checkpoint": Path(p).name} for p in values.checkpoints[samples]]
+        train("controller_correction", qpi, frozen)
+        # The budget of a controller correction counts its policy evaluation's samples too.
+        for r in methods["controller_correction"]["runs"]:
+            r["evaluation_samples"] = samples
+        save()
 
 
 # --------------------------------------------------------------------------------------------
@@ -453,12 +527,14 @@ COLOURS = {"dqn": "#7a7a7a", "decomposition": "#2f6db3", "correction": "#d9822b"
 
 def plot(payload: dict, path: Path) -> None:
     methods = payload["methods"]
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.6), sharey=True)
-    for ax, fusion in zip(axes, ("maxsum", "maxmin"), strict=True):
+    panels = ["maxsum", "maxmin"] + (["controller"] if "controller_qpi" in methods else [])
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4.6), sharey=True)
+    for ax, prior in zip(axes, panels, strict=True):
+        base = "controller_qpi" if prior == "controller" else prior
         groups = [
             ("dqn", "DQN", COLOURS["dqn"]),
-            (fusion, cm.LABELS[fusion], COLOURS["decomposition"]),
-            (f"{fusion}_correction", cm.LABELS[f"{fusion}_correction"], COLOURS["correction"]),
+            (base, cm.LABELS[base], COLOURS["decomposition"]),
+            (f"{prior}_correction", cm.LABELS[f"{prior}_correction"], COLOURS["correction"]),
         ]
         for name, label, colour in groups:
             if name not in methods:
@@ -474,7 +550,13 @@ def plot(payload: dict, path: Path) -> None:
             paper = PAPER_FASTEST_SAFE.get(name)
             if paper is not None:
                 ax.scatter([paper], [0], marker="*", s=110, color=colour, edgecolor="black", lw=0.5)
-        ax.set_title(f"{cm.LABELS[fusion]} fusion")
+        if prior == "controller" and "controller" in methods:
+            pts = [p for p in (_point(r) for r in methods["controller"]["runs"]) if p is not None]
+            x, y = np.mean(np.array(pts), axis=0)
+            ax.scatter([x], [y], marker="X", s=90, color="black", label=cm.LABELS["controller"])
+        ax.set_title(
+            "the controller, corrected" if prior == "controller" else f"{cm.LABELS[prior]} fusion"
+        )
         ax.set_xlabel("mean time to cross (s)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)

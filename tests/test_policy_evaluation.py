@@ -89,6 +89,7 @@ CONFIG = pe.EvaluationConfig(
     explore=0.3,
     max_grad_norm=float("inf"),
     huber_delta=100.0,  # a table: plain squared TD, no clipping of large errors
+    snapshot_every=16_000,
 )
 # Measured (keys of seeds 0-2): max |error| 0.060, 0.060, 0.077 against the exact Q^pi, whose
 # entries lie in [1.0, 2.0]; Q* is 0.50 away and the Q^pi that ignores terminations 3.53. The
@@ -100,7 +101,7 @@ TOLERANCE = 0.12
 def td_estimates():
     run = pe.make_policy_evaluation(CONFIG, EndingMDP(), table(), Params(), policy).run
     params, metrics = jax.jit(jax.vmap(run))(jax.random.split(jax.random.key(0), 3))
-    return np.asarray(params["table"]), metrics
+    return np.asarray(params["table"])[:, -1], metrics
 
 
 def test_the_reference_tells_q_pi_from_its_mutants():
@@ -114,8 +115,22 @@ def test_td_policy_evaluation_recovers_q_pi(td_estimates):
     tables, metrics = td_estimates
     errors = np.max(np.abs(tables - exact_q_pi()[None]), axis=(1, 2))
     assert np.all(errors < TOLERANCE), errors
-    assert np.all(np.asarray(metrics["loss"])[:, -1] > 0)  # it trained
-    assert metrics["loss"].shape == (3, CONFIG.steps)
+    assert np.all(np.asarray(metrics["loss"]) > 0)  # it trained from the first segment on
+    assert metrics["loss"].shape == (3, CONFIG.num_snapshots)
+
+
+def test_a_snapshot_is_the_shorter_run():
+    """The parameters at 4000 samples of an 8000-sample run are the 4000-sample run's."""
+    env, model, p = EndingMDP(), table(), Params()
+    kw = dict(num_envs=8, train_start=200, target_update=400, discount=GAMMA, lr=0.01)
+    long = pe.EvaluationConfig(total_samples=8_000, snapshot_every=4_000, **kw)
+    short = pe.EvaluationConfig(total_samples=4_000, **kw)
+    key = jax.random.key(1)
+    a, _ = jax.jit(pe.make_policy_evaluation(long, env, model, p, policy).run)(key)
+    b, _ = jax.jit(pe.make_policy_evaluation(short, env, model, p, policy).run)(key)
+    assert a["table"].shape == (2, S, A) and b["table"].shape == (1, S, A)
+    np.testing.assert_array_equal(np.asarray(a["table"][0]), np.asarray(b["table"][0]))
+    assert not np.array_equal(np.asarray(a["table"][0]), np.asarray(a["table"][1]))
 
 
 def test_monte_carlo_q_matches_the_exact_values():
@@ -153,6 +168,7 @@ def test_policy_evaluation_is_deterministic():
         ("max_grad_norm", 0.0),
         ("huber_delta", float("nan")),
         ("batch_size", True),
+        ("snapshot_every", 300),  # does not divide total_samples
     ],
 )
 def test_config_refuses_bad_values_naming_the_field(field, value):
