@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from pathlib import Path
 
@@ -49,6 +50,7 @@ from experiments.common import (  # noqa: E402
     use_all_cores,
     write_json,
 )
+from experiments.controller_values import controller_values  # noqa: E402
 from experiments.crosswalk import chosen_metrics  # noqa: E402
 from experiments.training import (  # noqa: E402
     SELECT_HELP,
@@ -87,12 +89,16 @@ PRESETS = {
         "num_envs": 4,  # one update per vector step: a smaller program to compile
     },
 }
-METHODS = ("maxmin", "maxmin_correction", "dqn", "vdn")
+CONTROLLER = ("controller_qpi", "controller_correction")  # beyond the paper
+METHODS = ("maxmin", "maxmin_correction", "dqn", "vdn", *CONTROLLER)
 SCHEDULES = {  # (exploration fraction, final epsilon): the paper's best
     "single": (0.5, 0.01),
     "maxmin_correction": (0.0, 0.01),
     "dqn": (0.5, 0.01),
     "vdn": (0.5, 0.01),
+    # Beyond the paper, which has no schedule for it: the max-min correction's, fixed before
+    # any run (a correction of a prior that already acts well explores little).
+    "controller_correction": (0.0, 0.01),
 }
 
 
@@ -321,6 +327,60 @@ def run(
             results[name] = learned_record(scored, b, wall, paths, schedule=SCHEDULES[method])
             save()
 
+    # -- beyond the paper: the controller's Q^pi, greedy and corrected -------------------------
+    # One policy evaluation per seed as long as the longest budget; its snapshot at B samples
+    # is the greedy policy's budget B, at B - c the prior of the correction of budget B.
+    budgets = preset["budgets"]
+    if any(f"{m}@{b}" not in results for m in CONTROLLER for b in budgets):
+        step = math.gcd(*budgets, *(b - c for b in budgets))
+        values = controller_values(
+            out,
+            "budget_controller_qpi",
+            seeds,
+            max(budgets),
+            step,
+            env,
+            **cm.evaluation_overrides(preset),
+        )
+        share = lambda b: values.wall_time_s * b / max(budgets)  # noqa: E731
+        evaluate = cm.controller_qpi_evaluator(preset["episodes"], env)
+        blank_qpi = zero_params(cm.model("controller_qpi")[0])
+        trainer = cm.trainer("controller_correction", cm.learner_config(preset, c), blank_qpi, env)
+        for b in budgets:
+            name = f"controller_qpi@{b}"
+            if name not in results:
+                t0 = time.perf_counter()
+                lo = values.params(out, b)
+                per_seed = []
+                for i, s in enumerate(seeds):
+                    key = jax.random.fold_in(jax.random.fold_in(jax.random.key(6), b), s)
+                    metrics = evaluate(key, lo[i])
+                    per_seed.append({"seed": s, **metrics, "checkpoint": values.checkpoints[b][i]})
+                results[name] = {
+                    "samples": b,
+                    "per_seed": per_seed,
+                    "wall_time_s": share(b) + time.perf_counter() - t0,
+                }
+                save()
+            name = f"controller_correction@{b}"
+            if name not in results:
+                lo = values.params(out, b - c)
+                frozen = [{"lo_checkpoint": Path(p).name} for p in values.checkpoints[b - c]]
+                schedule = SCHEDULES["controller_correction"]
+                wall, paths, scored = sweep_budget(
+                    "controller_correction", trainer, c, schedule, lo, frozen
+                )
+                results[name] = learned_record(
+                    scored,
+                    b,
+                    wall + share(b - c),
+                    paths,
+                    evaluation_samples=b - c,
+                    correction_samples=c,
+                    schedule=schedule,
+                )
+                save()
+
     payload = save()
     plot(payload, out / "budget.png")
     return payload
@@ -347,7 +407,14 @@ def curves(results: dict, preset: dict) -> dict:
     return out
 
 
-COLOURS = {"maxmin": "#2f6db3", "maxmin_correction": "#d9822b", "dqn": "#7a7a7a", "vdn": "#3b9b5a"}
+COLOURS = {
+    "maxmin": "#2f6db3",
+    "maxmin_correction": "#d9822b",
+    "dqn": "#7a7a7a",
+    "vdn": "#3b9b5a",
+    "controller_qpi": "#8c6bb1",
+    "controller_correction": "#c2185b",
+}
 
 
 def plot(payload: dict, path: Path) -> None:
