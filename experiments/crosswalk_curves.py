@@ -34,6 +34,9 @@ from experiments.common import (  # noqa: E402
 from experiments.crosswalk_pareto import representative  # noqa: E402
 
 METHODS = ("dqn", "maxsum_correction", "maxmin_correction")
+# Beyond the paper, shown when F2 has it. Its curve counts the correction's samples; its
+# policy evaluation's (``evaluation_samples`` in its runs) came before.
+EXTENSIONS = ("controller_correction",)
 NEAR_ZERO = 0.01  # "near 0% collisions": at most 1% of the evaluation episodes
 CROSSES = 0.95  # ... while at least 95% of them succeed
 
@@ -61,7 +64,8 @@ def run(out: Path) -> dict:
         raise FileNotFoundError(f"{path} not found: run experiments.crosswalk_pareto first")
     pareto = json.loads(path.read_text())
     curves = {}
-    for method in METHODS:
+    extensions = [m for m in EXTENSIONS if m in pareto["methods"]]
+    for method in (*METHODS, *extensions):
         if method not in pareto["methods"]:
             raise ValueError(
                 f"{path} has no {method} runs yet: finish experiments.crosswalk_pareto"
@@ -85,6 +89,7 @@ def run(out: Path) -> dict:
                 for r in runs
             ],
             "samples_per_run": pareto["methods"][method]["samples_per_run"],
+            "evaluation_samples": best.get("evaluation_samples", 0),
         }
     payload = {
         "methods": curves,
@@ -98,7 +103,12 @@ def run(out: Path) -> dict:
     return payload
 
 
-COLOURS = {"dqn": "#7a7a7a", "maxsum_correction": "#2f6db3", "maxmin_correction": "#d9822b"}
+COLOURS = {
+    "dqn": "#7a7a7a",
+    "maxsum_correction": "#2f6db3",
+    "maxmin_correction": "#d9822b",
+    "controller_correction": "#c2185b",
+}
 
 
 def plot(payload: dict, path: Path) -> None:
@@ -112,6 +122,8 @@ def plot(payload: dict, path: Path) -> None:
         for method, c in payload["methods"].items():
             run = f"schedule {c['config']}, seed {c['seed']}"
             label = f"{cm.LABELS[method]} ({run}" + (")" if c["safe"] else ", no safe policy)")
+            if c.get("evaluation_samples"):
+                label += f", after {c['evaluation_samples'] // 1000}k of policy evaluation"
             ax.plot(
                 [s / 1000 for s in c["samples"]],
                 [100 * v for v in c[outcome]],

@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 import jax
+import numpy as np
 
 from dcjax import stats
 from envs_jax import crosswalk as cw
@@ -133,9 +134,9 @@ def run(
     }
     for stage in STAGES:
         entry = log["stages"].setdefault(stage, {"wall_time_s": 0.0, "done": False})
-        if entry["done"]:
-            continue
-        print(f"== {stage} ==", flush=True)
+        # A finished stage runs again: each experiment skips what it finished, so this costs
+        # seconds, and a method added since (e.g. beyond the paper) trains into the same run.
+        print(f"== {stage} ==" + (" (finished before: resuming)" if entry["done"] else ""))
         t0 = time.perf_counter()
         jobs[stage]()
         # Time spent over every attempt (a resumed stage adds its own share).
@@ -390,7 +391,7 @@ def f3_section(out: Path, smoke: bool = False) -> list[str]:
         settled = sum(x is not None for x in per_run)
         lines.append(
             f"| {cm.LABELS[name]} | {tag} | {'never' if at is None else f'{at:,}'} | "
-            f"{settled}/{len(per_run)} | {paper[name]} |"
+            f"{settled}/{len(per_run)} | {paper.get(name, '–')} |"
         )
     lines += [
         "",
@@ -460,6 +461,125 @@ def f5_claims(payload: dict) -> list[claims.Claim]:
     ]
 
 
+EXT_F2_REFERENCES = (
+    "controller",
+    "controller_qpi",
+    "maxsum",
+    "maxmin",
+    "maxsum_correction",
+    "maxmin_correction",
+    "dqn",
+)
+EXT_F5_REFERENCES = ("dqn", "maxmin", "maxmin_correction", "controller_qpi")
+
+
+def ext_claims(pareto: dict, budget_payload: dict | None) -> list[claims.Claim]:
+    """Beyond the paper: does the controller's correction beat the controller, its own Q^pi,
+    the decompositions and DQN, on F2's fastest safe time and on F5's low budgets?"""
+    runs = {k: v["runs"] for k, v in pareto["methods"].items()}
+    out = []
+    if "controller_correction" in runs:
+        for b in EXT_F2_REFERENCES:
+            out.append(
+                claims.faster_safe(
+                    f"fastest safe {cm.LABELS['controller_correction']} faster than {cm.LABELS[b]}",
+                    "–",
+                    runs["controller_correction"],
+                    runs[b],
+                    crosswalk_pareto.fastest_safe,
+                )
+            )
+    if budget_payload is None:
+        return out
+    results, budgets = budget_payload["results"], budget_payload["settings"]["preset"]["budgets"]
+    low = [b for b in budgets if b <= 200_000] or budgets[:1]
+
+    def success(m):
+        return {
+            b: [p["success"] for p in results[f"{m}@{b}"]["per_seed"]]
+            for b in low
+            if f"{m}@{b}" in results
+        }
+
+    ours = success("controller_correction")
+    if len(ours) < len(low):
+        return out
+    low_text = ", ".join(f"{b // 1000}k" for b in low)
+    label = cm.LABELS["controller_correction"]
+    for b in EXT_F5_REFERENCES:
+        ref = success(b)
+        if len(ref) == len(low):
+            out.append(
+                claims.above_at_budgets(
+                    f"{label} above {cm.LABELS[b]} at low budgets ({low_text})",
+                    "–",
+                    ours,
+                    ref,
+                    low,
+                )
+            )
+    if "controller" in runs:  # a fixed policy: the same value at every budget, unpaired
+        fixed = [r["success"] for r in runs["controller"]]
+        out.append(
+            claims.above_at_budgets(
+                f"{label} above the controller itself at low budgets ({low_text})",
+                "–",
+                ours,
+                {b: fixed for b in low},
+                low,
+            )
+        )
+    return out
+
+
+def ext_section(out: Path, smoke: bool = False) -> list[str]:
+    pareto = json.loads((out / "pareto.json").read_text())
+    if "controller_correction" not in pareto["methods"]:
+        return []
+    budget_path = out / "budget.json"
+    budget_payload = json.loads(budget_path.read_text()) if budget_path.exists() else None
+    s = pareto["summary"]
+    samples = pareto["methods"]["controller_correction"]["runs"][0].get("evaluation_samples")
+    lines = [
+        "## Beyond the paper: correcting the rule-based controller",
+        "",
+        "The paper proposes, without showing it, a low-fidelity value from an existing "
+        "controller. Here the rule-based controller (`envs_jax.crosswalk.RuleBasedController`, "
+        "its settings untouched) is evaluated by TD policy evaluation on the 4-step history "
+        f"({samples:,} samples per run in F2, from its own episodes with 10% random actions; "
+        "`dcjax.policy_evaluation`), and that Q^pi is corrected like the decompositions. "
+        "The greedy policy of Q^pi alone is one policy-improvement step on the controller. "
+        + (
+            ""
+            if budget_payload is None
+            else "In F5, a correction's budget B counts the policy evaluation's B − "
+            f"{budget_payload['settings']['preset']['correction']:,} samples."
+        ),
+        "",
+        "| method | fastest safe time (s) | with time-outs (s) | safe policies | "
+        "fewest collisions | mean collisions | mean success |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name in ("controller", "controller_qpi", "controller_correction"):
+        m, rs = s[name], pareto["methods"][name]["runs"]
+        lines.append(
+            f"| {cm.LABELS[name]} | {_fmt(m['fastest_safe_time'])} | "
+            f"{_fmt(m.get('fastest_safe_time_with_timeouts'))} | "
+            f"{m['safe_policies']}/{m['policies']} | {100 * m['min_crash']:.1f}% | "
+            f"{100 * np.mean([r['crash'] for r in rs]):.2f}% | "
+            f"{100 * np.mean([r['success'] for r in rs]):.1f}% |"
+        )
+    lines += [
+        "",
+        f"The controller is one fixed policy: its {len(pareto['methods']['controller']['runs'])} "
+        f"rows are as many draws of {pareto['settings']['preset']['episodes']} new episodes, so "
+        "its spread is the episodes' noise alone.",
+        "",
+        *_claims_table(ext_claims(pareto, budget_payload), smoke),
+    ]
+    return lines
+
+
 def f5_section(out: Path, smoke: bool = False) -> list[str]:
     payload = json.loads((out / "budget.json").read_text())
     curves = payload["curves"]
@@ -506,6 +626,14 @@ def all_claims(out: Path) -> dict[str, list[dict]]:
     for stage, (name, make) in makers.items():
         if (out / name).exists():
             found[stage] = [c.to_dict() for c in make(json.loads((out / name).read_text()))]
+    if (out / "pareto.json").exists():
+        budget_path = out / "budget.json"
+        extension = ext_claims(
+            json.loads((out / "pareto.json").read_text()),
+            json.loads(budget_path.read_text()) if budget_path.exists() else None,
+        )
+        if extension:
+            found["beyond_the_paper"] = [c.to_dict() for c in extension]
     return found
 
 
@@ -527,7 +655,7 @@ def render_report(out: Path, log: dict) -> str:
     smoke = log["preset"] != "full"
     if smoke:
         lines += [SMOKE, ""]
-    for section in (f1_section, f2_section, f3_section, f5_section):
+    for section in (f1_section, f2_section, f3_section, f5_section, ext_section):
         lines += section(out, smoke) + [""]
     lines += f4_section(out) + [""]
     total = sum(e["wall_time_s"] for e in log["stages"].values())
