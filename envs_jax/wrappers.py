@@ -135,3 +135,16 @@ class GlobalReward(Wrapper):
         obs, state, reward, terminated, truncated, info = self.env.step(key, state, action, params)
         shared = jnp.broadcast_to(self.reduce(reward), jnp.shape(reward))
         return obs, state, shared, terminated, truncated, {**info, "individual_reward": reward}
+
+
+class TruncationAsTermination(Wrapper):
+    """Every truncation becomes a termination: the learner then bootstraps nothing past it.
+
+    Right where the observation includes the time left (the fisheries with
+    ``time_aware=True``): the horizon is then part of the state, and no value lies beyond it.
+    Without the time in the observation, a truncation must stay bootstrapped (the default).
+    """
+
+    def step(self, key, state, action, params):
+        obs, state, reward, terminated, truncated, info = self.env.step(key, state, action, params)
+        return obs, state, reward, terminated | truncated, jnp.zeros_like(truncated), info

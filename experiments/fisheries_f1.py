@@ -46,7 +46,7 @@ from dcjax import corrections, dqn, fusion, planning, sweep, vdn  # noqa: E402
 from dcjax.evaluate import fixed_or_random_policy, make_evaluator, switch_policy  # noqa: E402
 from dcjax.networks import per_agent_qmodel, zero_params  # noqa: E402
 from envs_jax.fisheries import Fisheries, multi_boat, single_boat  # noqa: E402
-from envs_jax.wrappers import GlobalReward  # noqa: E402
+from envs_jax.wrappers import GlobalReward, TruncationAsTermination  # noqa: E402
 from experiments.common import (  # noqa: E402
     holds_out,
     machine,
@@ -168,6 +168,19 @@ def local_values(obs: jax.Array) -> jax.Array:
     return obs[:, None]
 
 
+def time_aware_local_values(obs: jax.Array) -> jax.Array:
+    """With the season observed: each boat's region and the season, (11,) -> (10, 2)."""
+    n = obs.shape[0] - 1
+    return jnp.stack([obs[:n], jnp.full((n,), obs[n])], axis=1)
+
+
+def time_aware_env():
+    """The fisheries as the time-aware learners see them: once the season is in the
+    observation, the horizon is part of the state, so it ends the episode as a termination
+    (no bootstrapping past the last season), unlike the stationary learners' truncation."""
+    return TruncationAsTermination(Fisheries())
+
+
 def single_network(local):
     """The single-boat Q-model of the local problem (experiments.fisheries)."""
     from experiments.fisheries import single_boat_network
@@ -186,21 +199,37 @@ def config_for(preset: dict, samples: int, num_envs: int) -> dqn.DQNConfig:
     )
 
 
-def single_networks(preset: dict, num_envs: int, seeds: list[int], out: Path, name: str):
+def single_networks(
+    preset: dict,
+    num_envs: int,
+    seeds: list[int],
+    out: Path,
+    name: str,
+    time_aware: bool = False,
+):
     """Train (or resume) the single-boat network of every seed on the local problem; save
     the chosen ones (``preset["select"]``, else the last). Returns (Q-model, their scores on
-    the local problem, params per seed, wall time)."""
-    local = single_boat()
+    the local problem, params per seed, wall time). ``time_aware``: the season in the
+    observation and the horizon a termination (:func:`time_aware_env`)."""
+    local = single_boat(time_aware=time_aware)
     single_q = single_network(local)
     trainer = dqn.make_train(
-        config_for(preset, preset["single"], num_envs), Fisheries(), single_q, local
+        config_for(preset, preset["single"], num_envs),
+        time_aware_env() if time_aware else Fisheries(),
+        single_q,
+        local,
+        eval_env=Fisheries(),
     )
     hp = sweep.stack([dqn.FISHERIES_HPARAMS] * len(seeds))
     settings = [{"seed": s} for s in seeds]
     t0 = time.perf_counter()
     res = run_sweep(trainer, seeds, hp, settings, out, name)
     wall = time.perf_counter() - t0
-    network = {"method": "single_boat", "hidden": list(dqn.FISHERIES_HIDDEN)}
+    network = {
+        "method": "single_boat",
+        "hidden": list(dqn.FISHERIES_HIDDEN),
+        "time_aware": time_aware,
+    }
     flat, selected, scores = chosen_scores(res, trainer, local, preset.get("select", "final"))
     extra = with_selected(None, selected, len(seeds))
     save_policies(res, trainer, settings, out, name, network, extra, flat_params=flat)
@@ -467,10 +496,110 @@ def figure(
 
     for name in programs:
         learned(name, single_params)
-
+    time_aware(out, preset, results, run_seeds, num_envs, key, refs, correction, save)
     payload = save(refs)
     plot(payload, out / "fisheries.png")
     return payload
+
+
+# Beyond the paper: the learned methods with the season observed, against the time-aware DP.
+TIME_AWARE = ("ta_max_sum", "ta_max_sum_correction", "ta_decomposed_dqn", "ta_vdn")
+
+
+def time_aware(out, preset, results, run_seeds, num_envs, key, refs, correction, save) -> None:
+    """Decomposed DQN, VDN, max-sum and its correction with ``time_aware=True`` (the season in
+    every observation; each boat's local value sees its region and the season), trained with
+    the horizon as a termination (:func:`time_aware_env`), scored on the 10-boat problem and
+    as a percentage of the time-aware DP optimum. The same budgets and seeds as the
+    stationary methods; results under ``ta_*``."""
+    if all(m in results for m in TIME_AWARE):
+        return
+    env, learn_env = Fisheries(), time_aware_env()
+    params = multi_boat(time_aware=True)
+    obs0, _ = env.reset(jax.random.key(0), params)
+    n, n_actions = params.n_boats, len(params.actions)
+    optimum = refs["dp_time_aware"]
+    single_q, _, single_params, single_wall = single_networks(
+        preset, num_envs, run_seeds, out, "f1_ta_single", time_aware=True
+    )
+
+    def per_boat(obs, lo):
+        local = lambda x: single_q.apply(lo, x, None)  # noqa: E731
+        return corrections.per_agent_q_lo(local, time_aware_local_values)(obs)
+
+    if "ta_max_sum" not in results:
+        t0 = time.perf_counter()
+        policy = lambda k, obs, lo: fusion.joint_argmax(per_boat(obs, lo))  # noqa: E731
+        run = make_evaluator(env, params, policy, EPISODES, 100)
+        scores = [run(jax.random.fold_in(key, 80 + i), p).mean for i, p in enumerate(single_params)]
+        wall = single_wall + time.perf_counter() - t0
+        results["ta_max_sum"] = _time_aware_summary(scores, preset["single"], wall, optimum)
+        save(refs)
+    delta = delta_network(obs0, n, n_actions, correction)
+    corrected = corrections.corrected(per_boat, delta, 1.0, lo_params=single_params[0])
+    dqn_cfg = config_for(preset, preset["dqn"], num_envs)
+    local_example = jnp.zeros(2)
+    learners = {  # name -> (trainer, HParams per seed, samples, extra wall time)
+        "ta_max_sum_correction": (
+            dqn.make_train(
+                config_for(preset, preset["correction"], num_envs),
+                correction.train_env(learn_env),
+                corrected,
+                params,
+                eval_env=env,
+            ),
+            [dqn.FISHERIES_HPARAMS.replace(q={"w": 1.0, "lo": p}) for p in single_params],
+            preset["single"] + preset["correction"],
+            single_wall,
+        ),
+        "ta_decomposed_dqn": (
+            dqn.make_train(
+                dqn_cfg,
+                GlobalReward(learn_env),
+                per_agent_qmodel(obs0, n, n_actions, dqn.FISHERIES_HIDDEN),
+                params,
+                eval_env=env,
+            ),
+            [dqn.FISHERIES_HPARAMS] * len(run_seeds),
+            preset["dqn"],
+            0.0,
+        ),
+        "ta_vdn": (
+            dqn.make_train(
+                dqn_cfg,
+                learn_env,
+                vdn.vdn_agents(
+                    local_example, time_aware_local_values, n_actions, dqn.FISHERIES_HIDDEN
+                ),
+                params,
+                eval_env=env,
+            ),
+            [dqn.FISHERIES_HPARAMS] * len(run_seeds),
+            preset["dqn"],
+            0.0,
+        ),
+    }
+    for name, (trainer, hps, samples, extra_wall) in learners.items():
+        if name in results:
+            continue
+        t0 = time.perf_counter()
+        hp = sweep.stack(hps)
+        settings = [{"seed": s} for s in run_seeds]
+        res = run_sweep(trainer, run_seeds, hp, settings, out, f"f1_{name}", mode="vmap")
+        wall = time.perf_counter() - t0
+        flat, selected, scores = chosen_scores(res, trainer, params, preset["select"], hp)
+        network = {"method": name, "hidden": list(dqn.FISHERIES_HIDDEN), "boats": n}
+        extra = with_selected(None, selected, len(run_seeds))
+        save_policies(res, trainer, settings, out, f"f1_{name}", network, extra, flat_params=flat)
+        discard_state(out, f"f1_{name}")
+        results[name] = _time_aware_summary(scores, samples, extra_wall + wall, optimum)
+        save(refs)
+
+
+def _time_aware_summary(scores, samples, wall, optimum) -> dict:
+    summary = _summary(scores, samples, wall, optimum)
+    summary["percent_of_time_aware_optimum"] = summary.pop("percent_of_stationary_optimum")
+    return summary
 
 
 @holds_out
@@ -567,6 +696,7 @@ ORDER = [
     "vdn",
     "dp_correction",
     "dp_correction_reg",
+    *TIME_AWARE,
 ]
 LABELS = {
     "random": "random",
@@ -581,6 +711,10 @@ LABELS = {
     "vdn": "VDN",
     "dp_correction": "DP prior +\ncorrection",
     "dp_correction_reg": f"DP prior +\ncorr., λ={REGULARIZATION:g}",
+    "ta_max_sum": "time-aware\nmax-sum",
+    "ta_max_sum_correction": "time-aware\nmax-sum + corr.",
+    "ta_decomposed_dqn": "time-aware\ndecomposed DQN",
+    "ta_vdn": "time-aware\nVDN",
 }
 
 
@@ -588,10 +722,13 @@ def plot(payload: dict, path: Path) -> None:
     methods = payload["methods"]
     names = [m for m in ORDER if m in methods]
     x = np.arange(len(names))
-    fig, ax = plt.subplots(figsize=(11, 4.8))
+    fig, ax = plt.subplots(figsize=(11 + 0.8 * sum(m in TIME_AWARE for m in names), 4.8))
     means = [methods[m]["mean"] for m in names]
     errs = [methods[m]["stderr"] for m in names]
-    colours = ["#9aa5b1" if not m.startswith(LEARNED) else "#2f6db3" for m in names]
+    colours = [
+        "#8c6bb1" if m in TIME_AWARE else "#2f6db3" if m.startswith(LEARNED) else "#9aa5b1"
+        for m in names
+    ]
     ax.bar(x - 0.18, means, 0.36, yerr=errs, capsize=3, color=colours, label="dcjax (ours)")
     paper = payload["paper"]
     ax.bar(
@@ -616,9 +753,15 @@ def plot(payload: dict, path: Path) -> None:
         lw=1.2,
         label=f"DP best time-aware ({refs['dp_time_aware']:.2f})",
     )
-    for i in range(len(names)):
-        ax.text(i - 0.18, means[i] + errs[i] + 0.2, f"{means[i]:.2f}", ha="center", fontsize=7)
-    ax.set_xticks(x, [LABELS[m] for m in names], fontsize=8)
+    for i, m in enumerate(names):
+        text = f"{means[i]:.2f}"
+        if m in TIME_AWARE:  # the second group: its share of the time-aware optimum
+            text += f"\n{100 * means[i] / refs['dp_time_aware']:.0f}%"
+        ax.text(i - 0.18, means[i] + errs[i] + 0.2, text, ha="center", fontsize=7)
+    if any(m in TIME_AWARE for m in names):
+        first = min(i for i, m in enumerate(names) if m in TIME_AWARE)
+        ax.axvline(first - 0.5, color="k", lw=0.6)
+    ax.set_xticks(x, [LABELS[m] for m in names], fontsize=7)
     ax.set_ylabel("score (sum over 100 seasons of the mean reward)")
     seeds = payload["settings"]["preset"]["seeds"]
     ax.set_title(

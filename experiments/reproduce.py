@@ -232,7 +232,7 @@ def f1_section(out: Path, smoke: bool = False) -> list[str]:
         "|---|---|---|---|",
     ]
     for name in fisheries_f1.ORDER:
-        if name not in methods:
+        if name not in methods or name in fisheries_f1.TIME_AWARE:  # their own table below
             continue
         m = methods[name]
         p = paper.get(name)
@@ -254,6 +254,29 @@ def f1_section(out: Path, smoke: bool = False) -> list[str]:
         "",
         *_claims_table(f1_claims(payload), smoke),
     ]
+    time_aware = [m for m in fisheries_f1.TIME_AWARE if m in methods]
+    if time_aware:
+        lines += [
+            "",
+            "Beyond the paper, with the season observed (`time_aware=True`, each boat's local "
+            "value on its region and the season, the horizon learned as a termination since "
+            "it is then part of the state), against the time-aware DP optimum "
+            f"{refs['dp_time_aware']:.2f}:",
+            "",
+            "| policy | score | % of the time-aware optimum | its stationary counterpart |",
+            "|---|---|---|---|",
+        ]
+        for name in time_aware:
+            m = methods[name]
+            ci = stats.mean_interval(m["scores"])
+            pct = stats.mean_interval(m["percent_of_time_aware_optimum"])
+            base = methods.get(name.removeprefix("ta_"))
+            lines.append(
+                f"| {fisheries_f1.LABELS[name].replace(chr(10), ' ')} | "
+                f"{ci.estimate:.2f} [{_fmt(ci.low)}, {_fmt(ci.high)}] | "
+                f"{pct.estimate:.1f} [{_fmt(pct.low, 1)}, {_fmt(pct.high, 1)}] | "
+                f"{'–' if base is None else _fmt(base['mean'])} |"
+            )
     if "max_sum_correction_reg" in methods:
         lines += [
             "",
