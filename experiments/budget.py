@@ -147,7 +147,9 @@ def run(
     env: str = cw.DEFAULT_ENV,
     seeds: int | None = None,
     base_seed: int = 0,
+    extensions: bool = True,
 ) -> dict:
+    """Run (or resume) F5; ``extensions``: also the controller's methods beyond the paper."""
     preset = preset_for(preset_name, select, env, seeds, base_seed)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "budget.json"
@@ -331,7 +333,7 @@ def run(
     # One policy evaluation per seed as long as the longest budget; its snapshot at B samples
     # is the greedy policy's budget B, at B - c the prior of the correction of budget B.
     budgets = preset["budgets"]
-    if any(f"{m}@{b}" not in results for m in CONTROLLER for b in budgets):
+    if extensions and any(f"{m}@{b}" not in results for m in CONTROLLER for b in budgets):
         step = math.gcd(*budgets, *(b - c for b in budgets))
         values = controller_values(
             out,

@@ -277,7 +277,10 @@ def run(
     env: str = cw.DEFAULT_ENV,
     schedule_seeds: int | None = None,
     base_seed: int = 0,
+    extensions: bool = True,
 ) -> dict:
+    """Run (or resume) F2; ``extensions``: also the controller's methods beyond the paper
+    (:func:`controller`)."""
     preset = preset_for(preset_name, configs, select, env, schedule_seeds, base_seed)
     eval_config = cw.evaluation(env)
     timeout_s = eval_config.max_steps * eval_config.decision_period
@@ -360,7 +363,7 @@ def run(
             "vmap",
         )
         for m in ("maxsum_correction", "maxmin_correction", "dqn", "controller_correction")
-        if m not in methods
+        if m not in methods and (extensions or m != "controller_correction")
     }
 
     def train(method: str, lo: list | None = None, extra: list | None = None):
@@ -451,7 +454,8 @@ def run(
             train(method, lo, frozen)
     if "dqn" not in methods:
         train("dqn")
-    controller(out, preset, env, methods, seeds, settings, save, train)
+    if extensions:
+        controller(out, preset, env, methods, seeds, settings, save, train)
     payload = save()
     plot(payload, out / "pareto.png")
     return payload

@@ -279,8 +279,10 @@ def figure(
     select: str = "best",
     correction: CorrectionSettings = PAPER_CORRECTION,
     base_seed: int = 0,
+    extensions: bool = True,
 ) -> dict:
     """Run (or resume) F1; ``preset_name`` ("full", "quick", "tiny") overrides ``quick``.
+    ``extensions``: also the time-aware methods beyond the paper (:func:`time_aware`).
     ``base_seed``: the runs' seeds are ``1000 * base_seed + i``, clear of the held-out
     ``SELECTION_SEEDS`` for any base seed, and the evaluation episodes shift with it.
     ``select``: which network of each learned run is kept, saved and scored
@@ -496,7 +498,8 @@ def figure(
 
     for name in programs:
         learned(name, single_params)
-    time_aware(out, preset, results, run_seeds, num_envs, key, refs, correction, save)
+    if extensions:
+        time_aware(out, preset, results, run_seeds, num_envs, key, refs, correction, save)
     payload = save(refs)
     plot(payload, out / "fisheries.png")
     return payload

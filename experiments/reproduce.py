@@ -51,6 +51,10 @@ from experiments.common import (
 from experiments.training import SELECT_HELP, SELECTIONS, check_select
 
 STAGES = ("f1", "f2", "f3", "f4", "f5")
+# The methods beyond the paper (the controller correction in F2, F3 and F5; the time-aware
+# fisheries in F1) per preset: the quick preset leaves them out to stay a few-minute job
+# (each is several programs to compile); tiny keeps them so that the tests cover them.
+EXTENSIONS = {"full": True, "quick": False, "tiny": True}
 PRESETS = ("full", "quick", "tiny")
 SELECTED = {  # which network of each trained run the report's numbers are of
     "best": "Every trained network is its run's best in-program snapshot (`--select best`, as "
@@ -123,14 +127,19 @@ def run(
         log = {**settings, "stages": {}}
     jobs = {
         "f1": lambda: fisheries_f1.figure(
-            out, seeds=seeds, preset_name=preset, select=select, base_seed=base_seed
+            out,
+            seeds=seeds,
+            preset_name=preset,
+            select=select,
+            base_seed=base_seed,
+            extensions=EXTENSIONS[preset],
         ),
         "f2": lambda: crosswalk_pareto.run(
-            out, preset, configs, select, env, schedule_seeds, base_seed
+            out, preset, configs, select, env, schedule_seeds, base_seed, EXTENSIONS[preset]
         ),
         "f3": lambda: crosswalk_curves.run(out),
         "f4": lambda: policy_slices.run(out),
-        "f5": lambda: budget.run(out, preset, select, env, seeds, base_seed),
+        "f5": lambda: budget.run(out, preset, select, env, seeds, base_seed, EXTENSIONS[preset]),
     }
     for stage in STAGES:
         entry = log["stages"].setdefault(stage, {"wall_time_s": 0.0, "done": False})
