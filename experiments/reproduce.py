@@ -30,6 +30,7 @@ import numpy as np
 from dcjax import stats
 from envs_jax import crosswalk as cw
 from experiments import (
+    ablation,
     budget,
     claims,
     crosswalk_curves,
@@ -646,6 +647,92 @@ def f5_section(out: Path, smoke: bool = False) -> list[str]:
     return lines
 
 
+ABLATION_METRICS = (
+    ("success", "success", 100.0, 1, " pts"),
+    ("crash", "collisions", 100.0, 2, " pts"),
+    ("time_to_cross", "time to cross", 1.0, 2, " s"),
+    ("safe", "safe seeds", 100.0, 0, " pts"),
+)
+
+
+def ablation_section(out: Path) -> list[str]:
+    """ "What each difference from the paper does", from ``out/ablation.json`` (the full
+    ablation's results copied beside the report): every factor's paired effect on every
+    method and metric, with its interval, the ones whose interval excludes zero in bold."""
+    path = out / "ablation.json"
+    if not path.exists():
+        return []
+    payload = json.loads(path.read_text())
+    summary, preset = payload["summary"], payload["settings"]["preset"]
+    lines = [
+        "## What each difference from the paper does",
+        "",
+        f"From the ablation (`experiments.ablation`, preset `{payload['settings']['preset_name']}`"
+        f", {preset['seeds']} seeds per cell, base seed {preset.get('base_seed', 0)}; its "
+        "tables: `ablation.md`). Each cell changes one factor from the default (the paper's "
+        "environment and method); Δ is the paired difference to the default cell's same method "
+        "(same seeds; a correction factor on the same frozen single network), mean [95% "
+        "interval]; **bold** where the interval excludes zero. `earlier` is every factor as "
+        "this project had it before.",
+        "",
+        "| factor | method | " + " | ".join(f"Δ {name}" for _, name, *_ in ABLATION_METRICS) + " |",
+        "|---|---|" + "---|" * len(ABLATION_METRICS),
+    ]
+    shared = ablation.crosswalk_sweeps("default")
+    for cell, methods in summary["crosswalk"].items():
+        if cell == "default":
+            continue
+        own = ablation.crosswalk_sweeps(cell)
+        for method, row in methods.items():
+            if own.get(method) == shared.get(method):  # the default's own runs: Δ = 0
+                continue
+            cells = []
+            for key, _, scale, digits, unit in ABLATION_METRICS:
+                d = row.get(f"{key}_vs_default")
+                if d is None:
+                    cells.append("–")
+                    continue
+                e, lo, hi = (scale * d[k] for k in ("estimate", "low", "high"))
+                text = f"{e:+.{digits}f} [{lo:+.{digits}f}, {hi:+.{digits}f}]{unit}"
+                cells.append(f"**{text}**" if d["excludes_zero"] else text)
+            lines.append(f"| {cell} | {cm.LABELS.get(method, method)} | {' | '.join(cells)} |")
+    fish = summary.get("fisheries", {})
+    if fish:
+        lines += ["", "| fisheries factor | Δ score (max-sum + correction) |", "|---|---|"]
+        for cell, row in fish.items():
+            d = row.get("score_vs_default")
+            if cell == "default" or d is None:
+                continue
+            text = f"{d['estimate']:+.2f} [{d['low']:+.2f}, {d['high']:+.2f}]"
+            lines.append(f"| {cell} | {f'**{text}**' if d['excludes_zero'] else text} |")
+    moved = [
+        f"{cell} ({cm.LABELS.get(method, method)}, {name})"
+        for cell, methods in summary["crosswalk"].items()
+        for method, row in methods.items()
+        for key, name, *_ in ABLATION_METRICS
+        if (row.get(f"{key}_vs_default") or {}).get("excludes_zero")
+    ]
+    still = [
+        cell
+        for cell, methods in summary["crosswalk"].items()
+        if cell != "default"
+        and not any(
+            (row.get(f"{key}_vs_default") or {}).get("excludes_zero")
+            for row in methods.values()
+            for key, *_ in ABLATION_METRICS
+        )
+    ]
+    lines += [
+        "",
+        "Crosswalk effects whose interval excludes zero: "
+        + ("; ".join(moved) if moved else "none")
+        + ". Factors with no such effect on any method and metric: "
+        + (", ".join(still) if still else "none")
+        + ".",
+    ]
+    return lines
+
+
 def all_claims(out: Path) -> dict[str, list[dict]]:
     """Every claim record of the figures present in ``out``, for ``claims.json``."""
     makers = {
@@ -690,6 +777,8 @@ def render_report(out: Path, log: dict) -> str:
     for section in (f1_section, f2_section, f3_section, f5_section, ext_section):
         lines += section(out, smoke) + [""]
     lines += f4_section(out) + [""]
+    if ablation := ablation_section(out):
+        lines += ablation + [""]
     total = sum(e["wall_time_s"] for e in log["stages"].values())
     lines += [
         TIMING,
