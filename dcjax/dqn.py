@@ -140,9 +140,12 @@ def validate_config(c: DQNConfig) -> None:
     for name in ("per_alpha", "per_beta", "eps_start"):
         if not 0 <= getattr(c, name) <= 1:
             raise ValueError(f"invalid {name}={getattr(c, name)}: must lie in [0, 1]")
-    for name in ("per_eps", "max_grad_norm", "huber_delta"):
-        if not getattr(c, name) > 0:
-            raise ValueError(f"invalid {name}={getattr(c, name)}: must be positive")
+    for name in ("per_eps", "huber_delta"):
+        if not 0 < getattr(c, name) < float("inf"):
+            raise ValueError(f"invalid {name}={getattr(c, name)}: must be finite and positive")
+    # inf is the documented "no clipping" (a peer's setting, benchmarks/peers.py)
+    if not c.max_grad_norm > 0:
+        raise ValueError(f"invalid max_grad_norm={c.max_grad_norm}: must be positive (inf: none)")
     if c.loss not in LOSSES:
         raise ValueError(f"invalid loss={c.loss!r}: one of {sorted(LOSSES)}")
 
@@ -160,7 +163,8 @@ class HParams:
     schedule_samples: float = 0.0
 
     def check(self) -> None:
-        """Raise a ValueError naming the field (concrete values only)."""
+        """Raise a ValueError naming the field (concrete values only). NaN and inf are
+        refused everywhere: a NaN compares false, so a bound alone would let it through."""
         for name, lo, hi in (
             ("lr", 0.0, None),
             ("exploration_fraction", 0.0, 1.0),
@@ -170,10 +174,17 @@ class HParams:
             value = jnp.asarray(getattr(self, name))
             if isinstance(value, jax.core.Tracer):
                 continue
-            bad = (value < lo) | (value > hi) if hi is not None else value <= lo
-            if bool(jnp.any(bad)):
-                bound = f"[{lo}, {hi}]" if hi is not None else "> 0"
+            in_range = (value >= lo) & (value <= hi) if hi is not None else value > lo
+            if not bool(jnp.all(jnp.isfinite(value) & in_range)):
+                bound = f"finite, in [{lo}, {hi}]" if hi is not None else "finite and > 0"
                 raise ValueError(f"invalid {name}={getattr(self, name)}: must be {bound}")
+        for path, leaf in jax.tree_util.tree_flatten_with_path(self.q)[0]:
+            value = jnp.asarray(leaf)
+            if isinstance(value, jax.core.Tracer) or not jnp.issubdtype(value.dtype, jnp.inexact):
+                continue
+            if not bool(jnp.all(jnp.isfinite(value))):
+                where = jax.tree_util.keystr(path)
+                raise ValueError(f"invalid q{where}: non-finite values (NaN or inf)")
 
 
 # --------------------------------------------------------------------------------------------

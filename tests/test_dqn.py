@@ -96,6 +96,13 @@ def test_select_and_epsilon_schedule():
         (dict(buffer_size=4), "buffer_size"),
         (dict(batch_size=0), "batch_size"),
         (dict(loss="l1"), "loss"),
+        (dict(discount=float("nan")), "discount"),
+        (dict(per_alpha=float("nan")), "per_alpha"),
+        (dict(per_eps=float("inf")), "per_eps"),
+        (dict(per_eps=float("nan")), "per_eps"),
+        (dict(huber_delta=float("inf")), "huber_delta"),
+        (dict(max_grad_norm=float("nan")), "max_grad_norm"),
+        (dict(eps_start=float("nan")), "eps_start"),
     ],
 )
 def test_invalid_config_is_refused_before_compilation(overrides, field):
@@ -117,6 +124,32 @@ def test_invalid_hparams_are_refused():
         sweep.stack([dqn.HParams(exploration_fraction=1.5)])
     with pytest.raises(ValueError, match="lr"):
         sweep.stack([dqn.HParams(lr=0.0)])
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("lr", float("nan")),
+        ("lr", float("inf")),
+        ("exploration_fraction", float("nan")),
+        ("eps_end", float("nan")),
+        ("schedule_samples", float("nan")),
+        ("schedule_samples", float("inf")),
+    ],
+)
+def test_non_finite_hparams_are_refused_naming_the_field(field, value):
+    with pytest.raises(ValueError, match=f"invalid {field}="):
+        sweep.stack([dqn.HParams(**{field: value})])
+
+
+def test_a_non_finite_q_hyperparameter_or_frozen_network_is_refused():
+    with pytest.raises(ValueError, match=r"invalid q\['w'\]"):
+        sweep.stack([dqn.HParams(q={"w": float("nan")})])
+    frozen = {"lo": {"kernel": jnp.array([1.0, jnp.inf])}, "w": 1.0}
+    with pytest.raises(ValueError, match=r"q\['lo'\]\['kernel'\]"):
+        sweep.stack([dqn.HParams(q=frozen)])
+    max_grad_norm_inf = small_config(max_grad_norm=float("inf"))  # "no clipping" stays valid
+    assert max_grad_norm_inf.max_grad_norm == float("inf")
 
 
 def test_a_q_model_without_one_value_per_action_is_refused_before_compiling():
