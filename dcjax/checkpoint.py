@@ -125,10 +125,13 @@ def read_config(path: Path | str) -> dict:
     return _load(Path(path), arrays=False)[0]["config"]
 
 
-def restore(path: Path | str, template: Any) -> tuple[Any, dict]:
+def restore(path: Path | str, template: Any, allow_nonfinite: bool = False) -> tuple[Any, dict]:
     """Load a checkpoint into the structure of ``template``; returns (tree, config).
 
-    Raises a ValueError listing every leaf whose path, shape or dtype differs.
+    Raises a ValueError listing every leaf whose path, shape or dtype differs from the
+    template's, checked on the stored arrays themselves (not only on the record written
+    beside them), and, unless ``allow_nonfinite``, every floating leaf holding a NaN or an
+    inf (a diverged network would otherwise load silently).
     """
     path = Path(path)
     meta, stored = _load(path, arrays=True)
@@ -151,6 +154,23 @@ def restore(path: Path | str, template: Any) -> tuple[Any, dict]:
             problems.append(f"leaf {rec['path']!r} stored where {name!r} is expected")
         elif rec["shape"] != shape or rec["dtype"] != dtype:
             problems.append(f"{name}: stored {rec['dtype']}{rec['shape']}, expected {dtype}{shape}")
+    if not problems:
+        for (p, leaf), value, rec in zip(expected, stored, meta["leaves"], strict=True):
+            name = _path_name(p)
+            if rec["key"]:
+                continue  # key data: its record is its signature
+            shape, dtype = _signature(leaf)
+            if list(value.shape) != shape or str(value.dtype) != dtype:
+                problems.append(
+                    f"{name}: the stored array is {value.dtype}{list(value.shape)} (its record "
+                    f"says {rec['dtype']}{rec['shape']}), expected {dtype}{shape}"
+                )
+            elif (
+                not allow_nonfinite
+                and np.issubdtype(value.dtype, np.inexact)
+                and not np.all(np.isfinite(value))
+            ):
+                problems.append(f"{name}: non-finite values (NaN or inf)")
     if problems:
         shown = "; ".join(problems[:8]) + (
             f"; ... ({len(problems)} in all)" if len(problems) > 8 else ""

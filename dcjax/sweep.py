@@ -842,7 +842,9 @@ def run(
     if checkpoint_path is not None and Path(checkpoint_path).exists():
         # Checkpoints hold the real runs only, so a sweep resumes on any number of devices.
         try:
-            state, meta = checkpoint.restore(checkpoint_path, template)
+            # A state may hold infinities by design (a best score of -inf before any
+            # evaluation); divergence is the learner's params_finite metric.
+            state, meta = checkpoint.restore(checkpoint_path, template, allow_nonfinite=True)
         except ValueError as err:
             raise ValueError(
                 f"{err}. It is the state of an interrupted run with other settings (another "
