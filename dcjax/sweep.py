@@ -22,9 +22,12 @@ import concurrent.futures
 import csv
 import dataclasses
 import functools
+import hashlib
 import io
 import itertools
+import json
 import os
+import subprocess
 import time
 import warnings
 from pathlib import Path
@@ -774,6 +777,82 @@ def _warn_diverged(history: dict[str, list], warned: set[int], chunk: int) -> No
 _now = time.perf_counter  # the clock of the checkpoint schedule (a seam for its test)
 
 
+def _digest(tree: Any) -> str:
+    """A short fingerprint of a pytree's values (and its structure)."""
+    h = hashlib.sha256(str(jax.tree.structure(tree)).encode())
+    for leaf in jax.tree.leaves(tree):
+        value = jax.random.key_data(leaf) if _is_key_array(leaf) else leaf
+        array = np.ascontiguousarray(np.asarray(value))
+        h.update(str(array.dtype).encode() + str(array.shape).encode() + array.tobytes())
+    return h.hexdigest()[:16]
+
+
+def _is_key_array(x) -> bool:
+    return isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def code_version() -> str | None:
+    """The git commit of this checkout (with "+changes" when the tree is dirty), if any."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        out = subprocess.run(
+            ["git", "-C", str(root), "describe", "--always", "--dirty=+changes"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None
+
+
+def resume_record(trainer: Trainer, keys, hparams: HParams, settings, total: int) -> dict:
+    """What a result depends on, saved with a sweep's state: a resume must match it."""
+    fields = {f.name: getattr(hparams, f.name) for f in dataclasses.fields(hparams)}
+    return {
+        "config": json.loads(json.dumps(dataclasses.asdict(trainer.config), default=str)),
+        "hparams": {name: _digest(value) for name, value in fields.items()},
+        "keys": _digest(keys),
+        "settings": json.loads(json.dumps(settings, default=str)),
+        "num_chunks": total,
+        "code_version": code_version(),
+    }
+
+
+def check_resume(saved: dict | None, now: dict, path) -> None:
+    """Refuse a resume whose settings differ from the saved state's, naming each difference;
+    a changed code version is reported, not refused (long runs resume across commits). A
+    state saved before these records existed is checked by its structure only."""
+    if saved is None:
+        return
+    problems = []
+    for k in sorted(set(saved["config"]) | set(now["config"])):
+        if saved["config"].get(k) != now["config"].get(k):
+            was, new = saved["config"].get(k), now["config"].get(k)
+            problems.append(f"config.{k}: saved {was!r}, now {new!r}")
+    for k in sorted(set(saved["hparams"]) | set(now["hparams"])):
+        if saved["hparams"].get(k) != now["hparams"].get(k):
+            problems.append(f"hparams.{k} differ")
+    if saved["keys"] != now["keys"]:
+        problems.append("the seeds (run keys) differ")
+    if saved["settings"] != now["settings"]:
+        problems.append("the runs' settings differ")
+    if saved["num_chunks"] != now["num_chunks"]:
+        problems.append(f"num_chunks: saved {saved['num_chunks']}, now {now['num_chunks']}")
+    if problems:
+        raise ValueError(
+            f"{path} was saved by a sweep with other settings, and resuming would mix two "
+            f"experiments: {'; '.join(problems)}. Delete it to start again, or resume with the "
+            "settings it was saved with"
+        )
+    if saved.get("code_version") != now.get("code_version"):
+        warnings.warn(
+            f"{path}: resuming a state saved by code version {saved.get('code_version')} "
+            f"with {now.get('code_version')}",
+            stacklevel=3,
+        )
+
+
 def run(
     trainer: Trainer,
     keys: jax.Array,
@@ -828,13 +907,14 @@ def run(
         raise ValueError(f"invalid checkpoint_seconds={checkpoint_seconds!r}: needs a number >= 0")
     if stop_after is not None and (not isinstance(stop_after, int) or stop_after < 0):
         raise ValueError(f"invalid stop_after={stop_after!r}: needs an int >= 0 or None")
+    total = trainer.config.num_chunks if num_chunks is None else num_chunks
+    if not isinstance(total, int) or total < 1:
+        raise ValueError(f"invalid num_chunks={num_chunks!r}: needs an int >= 1")
+    record = resume_record(trainer, keys, hparams, settings, total)
     # The chunk program donates the state: XLA updates the replay buffers in place.
     ex = Executor(trainer, num_runs, mode)
     keys, hparams = ex.spread(keys), ex.spread(hparams)
     template = ex.check_memory(keys, hparams)
-    total = trainer.config.num_chunks if num_chunks is None else num_chunks
-    if not isinstance(total, int) or total < 1:
-        raise ValueError(f"invalid num_chunks={num_chunks!r}: needs an int >= 1")
     t0 = time.perf_counter()
 
     history: dict[str, list] = {}
@@ -851,7 +931,13 @@ def run(
                 "learner configuration, network or number of runs): delete it to start again, "
                 "or resume with the settings it was saved with"
             ) from err
+        check_resume(meta.get("resume"), record, checkpoint_path)
         start = int(meta["chunk"])
+        if start > total:
+            raise ValueError(
+                f"{checkpoint_path} holds {start} chunks, more than this run's {total}: it is "
+                "another experiment's state; delete it to start again"
+            )
         history = {k: [np.asarray(c) for c in v] for k, v in meta["metrics"].items()}
         state = ex.spread(state)
     else:
@@ -893,6 +979,7 @@ def run(
                 {
                     "chunk": c + 1,
                     "metrics": {k: [v.tolist() for v in vs] for k, vs in history.items()},
+                    "resume": record,
                 },
             )
             last_save = _now()
