@@ -46,13 +46,14 @@ from dcjax.networks import zero_params  # noqa: E402
 from envs_jax.fisheries import Fisheries, multi_boat  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
 from experiments import fisheries_f1  # noqa: E402
-from experiments.common import (  # noqa: E402
+from experiments.common import (
     command,
     holds_out,
     machine,
     non_negative_int,
     out_dir,
     positive_int,
+    read_json,  # noqa: E402
     shifted_seeds,
     use_all_cores,
     write_json,
@@ -209,7 +210,7 @@ def run(
     path = out / "ablation.json"
     done: dict = {}
     if path.exists():
-        old = json.loads(path.read_text())
+        old = read_json(path)
         if old.get("settings", {}).get("preset") == preset:
             done = old["sweeps"]
         else:

@@ -40,12 +40,13 @@ from dcjax import checkpoint, stats, sweep  # noqa: E402
 from dcjax.networks import zero_params  # noqa: E402
 from envs_jax import crosswalk as cw  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
-from experiments.common import (  # noqa: E402
+from experiments.common import (
     command,
     holds_out,
     machine,
     mean_stderr,
     out_dir,
+    read_json,  # noqa: E402
     shifted_seeds,
     use_all_cores,
     write_json,
@@ -155,7 +156,7 @@ def run(
     path = out / "budget.json"
     results: dict = {}
     if path.exists():
-        old = json.loads(path.read_text())
+        old = read_json(path)
         if old.get("settings", {}).get("preset") == preset:
             results = old["results"]
         else:

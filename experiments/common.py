@@ -27,6 +27,29 @@ def write_json(path: Path, payload: dict) -> None:
         f.write("\n")
 
 
+class BadResults(ValueError):
+    """A results file that cannot be read whole."""
+
+
+def read_json(path: Path) -> dict:
+    """A results file, whole, or a :class:`BadResults` naming it: a corrupted or cut file
+    (results are written atomically, so a half-written one is another program's or a disk's
+    doing) is never half-read."""
+    path = Path(path)
+    try:
+        payload = json.loads(path.read_text())
+    except UnicodeDecodeError as err:
+        raise BadResults(f"{path} is not a text file ({err}); delete it to recompute") from err
+    except json.JSONDecodeError as err:
+        raise BadResults(
+            f"{path} is not valid JSON (cut or corrupted at line {err.lineno}, column "
+            f"{err.colno}); delete it to recompute it"
+        ) from err
+    if not isinstance(payload, dict):
+        raise BadResults(f"{path} holds a {type(payload).__name__}, not a results record")
+    return payload
+
+
 LOCK_NAME = ".dcjax.lock"
 _held: dict[Path, int] = {}  # folders this process holds, with its nesting depth
 
@@ -113,7 +136,7 @@ def command(main):
     def run(argv=None):
         try:
             return main(argv)
-        except (FolderInUse, sweep.SweepTooLarge) as err:
+        except (FolderInUse, sweep.SweepTooLarge, BadResults) as err:
             raise SystemExit(f"error: {err}") from None
 
     return run

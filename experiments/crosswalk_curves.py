@@ -15,7 +15,6 @@ comparison over all runs. Writes ``DIR/curves.json`` and ``DIR/curves.png``.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import matplotlib
@@ -24,10 +23,11 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from experiments import crosswalk_methods as cm  # noqa: E402
-from experiments.common import (  # noqa: E402
+from experiments.common import (
     command,
     holds_out,
     out_dir,
+    read_json,  # noqa: E402
     use_all_cores,
     write_json,
 )
@@ -62,7 +62,7 @@ def run(out: Path) -> dict:
     path = out / "pareto.json"
     if not path.exists():
         raise FileNotFoundError(f"{path} not found: run experiments.crosswalk_pareto first")
-    pareto = json.loads(path.read_text())
+    pareto = read_json(path)
     curves = {}
     extensions = [m for m in EXTENSIONS if m in pareto["methods"]]
     for method in (*METHODS, *extensions):

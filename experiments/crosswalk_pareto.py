@@ -47,12 +47,13 @@ from dcjax.evaluate import make_evaluator  # noqa: E402
 from dcjax.networks import zero_params  # noqa: E402
 from envs_jax import crosswalk as cw  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
-from experiments.common import (  # noqa: E402
+from experiments.common import (
     command,
     holds_out,
     machine,
     out_dir,
     positive_int,
+    read_json,  # noqa: E402
     shifted_seeds,
     use_all_cores,
     write_json,
@@ -289,7 +290,7 @@ def run(
     search = sample_configs(preset["configs"])
     methods: dict = {}
     if path.exists():
-        old = json.loads(path.read_text())
+        old = read_json(path)
         if old.get("settings", {}).get("preset") == preset:
             methods = old["methods"]  # resume: keep the finished methods
         else:

@@ -30,7 +30,6 @@ finished ones.
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from pathlib import Path
 
@@ -47,10 +46,11 @@ from dcjax.evaluate import fixed_or_random_policy, make_evaluator, switch_policy
 from dcjax.networks import per_agent_qmodel, zero_params  # noqa: E402
 from envs_jax.fisheries import Fisheries, multi_boat, single_boat  # noqa: E402
 from envs_jax.wrappers import GlobalReward, TruncationAsTermination  # noqa: E402
-from experiments.common import (  # noqa: E402
+from experiments.common import (
     holds_out,
     machine,
     mean_stderr,
+    read_json,  # noqa: E402
     shifted_seeds,
     write_json,
 )
@@ -302,7 +302,7 @@ def figure(
     path = out / "fisheries.json"
     results: dict = {}
     if path.exists():
-        old = json.loads(path.read_text())
+        old = read_json(path)
         if old.get("settings", {}).get("preset") == preset:
             results = old["methods"]  # resume: keep finished methods
     env, params = Fisheries(), multi_boat()

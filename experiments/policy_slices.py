@@ -13,7 +13,6 @@ sensor noise, so the pedestrian reads as absent wherever the obstacle hides it. 
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import jax
@@ -28,10 +27,11 @@ from matplotlib.patches import Patch  # noqa: E402
 
 from envs_jax import crosswalk as cw  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
-from experiments.common import (  # noqa: E402
+from experiments.common import (
     command,
     holds_out,
     out_dir,
+    read_json,  # noqa: E402
     use_all_cores,
     write_json,
 )
@@ -74,7 +74,7 @@ def run(out: Path) -> dict:
     path = out / "pareto.json"
     if not path.exists():
         raise FileNotFoundError(f"{path} not found: run experiments.crosswalk_pareto first")
-    pareto = json.loads(path.read_text())
+    pareto = read_json(path)
     params = cw.evaluation()
     maps = {}
     for method in METHODS:

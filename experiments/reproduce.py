@@ -46,6 +46,7 @@ from experiments.common import (
     non_negative_int,
     out_dir,
     positive_int,
+    read_json,
     use_all_cores,
     write_json,
 )
@@ -114,7 +115,7 @@ def run(
     if compile_cache:
         enable_compile_cache(out / "jax_cache" if compile_cache is True else Path(compile_cache))
     log_path = out / "reproduce.json"
-    log = json.loads(log_path.read_text()) if log_path.exists() else {}
+    log = read_json(log_path) if log_path.exists() else {}
     settings = {
         "preset": preset,
         "configs": configs,
@@ -227,7 +228,7 @@ def f1_claims(payload: dict) -> list[claims.Claim]:
 
 
 def f1_section(out: Path, smoke: bool = False) -> list[str]:
-    payload = json.loads((out / "fisheries.json").read_text())
+    payload = read_json(out / "fisheries.json")
     methods, paper = payload["methods"], payload["paper"]
     seeds = payload["settings"]["preset"]["seeds"]
     lines = [
@@ -325,7 +326,7 @@ def f2_claims(payload: dict) -> list[claims.Claim]:
 
 
 def f2_section(out: Path, smoke: bool = False) -> list[str]:
-    payload = json.loads((out / "pareto.json").read_text())
+    payload = read_json(out / "pareto.json")
     s = payload["summary"]
     preset = payload["settings"]["preset"]
     per = preset.get("schedule_seeds", 1)
@@ -402,7 +403,7 @@ def f3_claims(payload: dict) -> list[claims.Claim]:
 
 
 def f3_section(out: Path, smoke: bool = False) -> list[str]:
-    payload = json.loads((out / "curves.json").read_text())
+    payload = read_json(out / "curves.json")
     lines = [
         "## F3: crosswalk training curves",
         "",
@@ -437,7 +438,7 @@ def f3_section(out: Path, smoke: bool = False) -> list[str]:
 
 
 def f4_section(out: Path) -> list[str]:
-    payload = json.loads((out / "slices.json").read_text())
+    payload = read_json(out / "slices.json")
     accels = payload["settings"]["accelerations"]
     lines = [
         "## F4: policy slices",
@@ -566,11 +567,11 @@ def ext_claims(pareto: dict, budget_payload: dict | None) -> list[claims.Claim]:
 
 
 def ext_section(out: Path, smoke: bool = False) -> list[str]:
-    pareto = json.loads((out / "pareto.json").read_text())
+    pareto = read_json(out / "pareto.json")
     if "controller_correction" not in pareto["methods"]:
         return []
     budget_path = out / "budget.json"
-    budget_payload = json.loads(budget_path.read_text()) if budget_path.exists() else None
+    budget_payload = read_json(budget_path) if budget_path.exists() else None
     s = pareto["summary"]
     samples = pareto["methods"]["controller_correction"]["runs"][0].get("evaluation_samples")
     lines = [
@@ -614,7 +615,7 @@ def ext_section(out: Path, smoke: bool = False) -> list[str]:
 
 
 def f5_section(out: Path, smoke: bool = False) -> list[str]:
-    payload = json.loads((out / "budget.json").read_text())
+    payload = read_json(out / "budget.json")
     curves = payload["curves"]
     preset = payload["settings"]["preset"]
     budgets = preset["budgets"]
@@ -662,7 +663,7 @@ def ablation_section(out: Path) -> list[str]:
     path = out / "ablation.json"
     if not path.exists():
         return []
-    payload = json.loads(path.read_text())
+    payload = read_json(path)
     summary, preset = payload["summary"], payload["settings"]["preset"]
     lines = [
         "## What each difference from the paper does",
@@ -744,12 +745,12 @@ def all_claims(out: Path) -> dict[str, list[dict]]:
     found = {}
     for stage, (name, make) in makers.items():
         if (out / name).exists():
-            found[stage] = [c.to_dict() for c in make(json.loads((out / name).read_text()))]
+            found[stage] = [c.to_dict() for c in make(read_json(out / name))]
     if (out / "pareto.json").exists():
         budget_path = out / "budget.json"
         extension = ext_claims(
-            json.loads((out / "pareto.json").read_text()),
-            json.loads(budget_path.read_text()) if budget_path.exists() else None,
+            read_json(out / "pareto.json"),
+            read_json(budget_path) if budget_path.exists() else None,
         )
         if extension:
             found["beyond_the_paper"] = [c.to_dict() for c in extension]

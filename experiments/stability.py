@@ -17,13 +17,12 @@ the expected behaviour of an interval at its seed count; a holds / does-not-hold
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from dcjax import stats
 from experiments import ablation
 from experiments import crosswalk_methods as cm
-from experiments.common import shifted_seeds, write_json
+from experiments.common import read_json, shifted_seeds, write_json
 from experiments.reproduce import f2_claims
 
 
@@ -44,8 +43,8 @@ def ablation_runs(payload: dict, cell: str = "default") -> dict[str, list[dict]]
 
 
 def compare(full: Path, ablation_dir: Path) -> dict:
-    pareto = json.loads((full / "pareto.json").read_text())
-    abl = json.loads((ablation_dir / "ablation.json").read_text())
+    pareto = read_json(full / "pareto.json")
+    abl = read_json(ablation_dir / "ablation.json")
     first = f2_claims(pareto)
     second = f2_claims({"methods": {m: {"runs": r} for m, r in ablation_runs(abl).items()}})
     rows = []
