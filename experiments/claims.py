@@ -84,11 +84,14 @@ def paired_better(text: str, paper: str, a: Sequence[float], b: Sequence[float])
 
 
 def schedule_groups(runs: list[dict]) -> list[list[dict]]:
-    """The runs of one method, one group per sampled schedule (its seeds)."""
+    """The runs of one method, one group per sampled schedule (its seeds). Where every
+    schedule has one seed, resampling within them would return the same runs every time (an
+    interval of zero width): the runs are then one group."""
     by: dict[int, list[dict]] = {}
     for r in runs:
         by.setdefault(r["config"], []).append(r)
-    return [by[k] for k in sorted(by)]
+    groups = [by[k] for k in sorted(by)]
+    return [list(runs)] if all(len(g) == 1 for g in groups) else groups
 
 
 def _resampled(
@@ -136,7 +139,31 @@ def faster_safe(
 
     interval = _resampled(tagged, gap, seed)
     note = f"{best_a['time_to_cross']:.2f} s against {best_b['time_to_cross']:.2f} s"
-    return sign_claim(text, paper, interval, " s", note)
+    if interval is None:  # both have a safe policy, but most resamples lose one of them
+        note += "; fewer than half the resamples keep a safe policy of both"
+        return Claim(text, paper, None, stats.INCONCLUSIVE, note=note)
+    claim = sign_claim(text, paper, interval, " s", note)
+    # The interval is of the resamples where both have a safe policy. One where only the
+    # reference has one is a resample where the claim fails: if more than the interval's tail
+    # (2.5%) are such, the claim cannot hold at this level.
+    lost = _share_without(tagged, "a", "b", fastest, seed)
+    if claim.verdict == stats.HOLDS and lost > 0.025:
+        note += f"; no safe policy of its own in {100 * lost:.0f}% of the resamples"
+        return Claim(text, paper, interval, stats.INCONCLUSIVE, " s", note)
+    return claim
+
+
+def _share_without(tagged, own: str, other: str, fastest, seed: int, resamples: int = 2000):
+    """The share of resamples (within schedules) in which ``own`` has no safe policy while
+    ``other`` has one."""
+    rng = np.random.default_rng(seed + 1)
+    lost = 0
+    for _ in range(resamples):
+        sample = [g[i] for g in tagged for i in rng.integers(0, len(g), len(g))]
+        mine = fastest([r for tag, r in sample if tag == own])
+        theirs = fastest([r for tag, r in sample if tag == other])
+        lost += mine is None and theirs is not None
+    return lost / resamples
 
 
 def dominates(

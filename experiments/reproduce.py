@@ -489,7 +489,7 @@ def f5_claims(payload: dict) -> list[claims.Claim]:
         claims.smallest_spread(
             "the correction has the smallest standard error over seeds",
             "yes",
-            success,
+            {m: success[m] for m in budget.METHODS if m not in budget.CONTROLLER},
             "maxmin_correction",
         ),
     ]

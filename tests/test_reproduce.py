@@ -108,6 +108,24 @@ def test_claims_faster_safe_and_frontier_domination():
     assert claims.faster_safe("u", "", unsafe, dqn, fastest).verdict == stats.DOES_NOT_HOLD
     waits = [_run(k, 0.0, 21.1, success=0.45) for k in range(3)]
     assert claims.faster_safe("w", "", waits, unsafe, fastest).verdict == stats.NOT_MEASURABLE
+    # One seed per schedule: resampled as one group, not within schedules of one run (which
+    # would give an interval of zero width, and a verdict from one draw).
+    single = [_run(k, 0.0, 8.4 + 0.3 * k, seed=k) for k in range(6)]
+    single_ref = [_run(k, 0.0, 8.6 + 0.3 * k, seed=k) for k in range(6)]
+    lone = claims.faster_safe("one seed each", "", single, single_ref, fastest)
+    assert lone.interval.high > lone.interval.low
+    # A safe policy in one run of ten, faster than the reference's: a third of the resamples
+    # lose it, so the claim cannot hold, though every resample that keeps it says it does.
+    rare = [_run(0, 0.0, 7.0, seed=0)] + [_run(k, 0.05, 7.0, seed=k) for k in range(1, 10)]
+    rare_claim = claims.faster_safe("rare", "", rare, single_ref, fastest)
+    assert rare_claim.verdict == stats.INCONCLUSIVE and "no safe policy of its own" in (
+        rare_claim.note
+    )
+    assert rare_claim.interval.low > 0
+    # In one run of twenty of five schedules: most resamples lose it.
+    rarer = [_run(0, 0.0, 7.0, seed=0)] + [_run(k % 5, 0.05, 7.0, seed=k) for k in range(1, 20)]
+    rarer_claim = claims.faster_safe("rarer", "", rarer, single_ref, fastest)
+    assert rarer_claim.verdict == stats.INCONCLUSIVE
     front_a = [(8.0, 1.0), (9.0, 0.0)]
     assert reproduce.dominated_share(front_a, [(8.5, 1.0), (10.0, 0.0)]) == 1.0
     assert reproduce.dominated_share(front_a, [(7.0, 3.0), (10.0, 0.0)]) == 0.5
