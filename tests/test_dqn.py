@@ -25,7 +25,7 @@ from tests_helpers import (
 )
 
 from dcjax import checkpoint, dqn, sweep
-from dcjax.networks import QNetwork, dueling, mlp_qmodel, relu
+from dcjax.networks import QModel, QNetwork, dueling, mlp_qmodel, relu
 
 # --------------------------------------------------------------------------------------------
 # Hand-computed pieces
@@ -284,6 +284,48 @@ def test_dqn_converges_to_the_optimal_q_of_a_small_mdp(prioritized):
     np.testing.assert_allclose(table, q_star, atol=0.15)
     np.testing.assert_array_equal(table.argmax(1), q_star.argmax(1))
     assert np.asarray(metrics["updates"]).sum() == (24_000 - 200) // 4 + 2  # warm-up excluded
+
+
+@pytest.mark.slow
+def test_dqn_learns_q_star_where_episodes_terminate():
+    """An MDP whose (s, a) end the episode with probability 0.05-0.4: its Q* is about 3 from
+    the Q* of a learner that ignores terminations, and DQN must find the first.
+
+    The squared loss (a Huber delta above every TD error): with the default delta of 1 the
+    target here is bimodal (r alone when the episode ends, r + 0.9 Q(s') ~ r + 2 when it goes
+    on), and the Huber M-estimate sits above its mean (measured: +1.3 on average). That is a
+    property of the Huber loss, not of the terminations, so it stays out of this test."""
+    from tests_helpers import (
+        ENDING_A,
+        ENDING_GAMMA,
+        ENDING_S,
+        EndingMDP,
+        EndingParams,
+        exact_q_star,
+    )
+
+    q_star, ignored = exact_q_star(), exact_q_star(terminations=False)
+    tolerance = 0.35
+    assert np.min(np.abs(q_star - ignored)) > 5 * tolerance
+    cfg = small_config(
+        total_samples=48_000,
+        eval_every=16_000,
+        prioritized=False,
+        target_update=400,
+        discount=ENDING_GAMMA,
+        batch_size=64,
+        huber_delta=10.0,
+    )
+    table = QModel(
+        init=lambda key: {"table": jnp.zeros((ENDING_S, ENDING_A))},
+        apply=lambda params, obs, hyper=None: obs @ params["table"],
+    )
+    trainer = dqn.make_train(cfg, EndingMDP(), table, EndingParams())
+    hp = dqn.HParams(lr=4e-3, exploration_fraction=0.0, eps_end=1.0)  # uniform behaviour
+    state, _ = jax.jit(trainer.train)(jax.random.key(1), hp)
+    learned = np.asarray(state.params).reshape(ENDING_S, ENDING_A)
+    # Measured (keys 0-2): largest errors 0.17, 0.08, 0.22, Q* in [1.34, 2.50].
+    np.testing.assert_allclose(learned, q_star, atol=tolerance)
 
 
 def test_update_to_sample_ratio_does_not_depend_on_num_envs():

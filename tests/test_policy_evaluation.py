@@ -7,62 +7,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from flax import struct
+from tests_helpers import ENDING_A as A
+from tests_helpers import ENDING_GAMMA as GAMMA
+from tests_helpers import ENDING_S as S
+from tests_helpers import PI, EndingMDP, exact_q_pi, exact_q_star
+from tests_helpers import EndingParams as Params
 
 from dcjax import policy_evaluation as pe
 from dcjax.networks import QModel
-from envs_jax.core import Box, Discrete, Environment
-
-S, A, GAMMA = 4, 3, 0.9
-_rng = np.random.default_rng(3)
-P = _rng.dirichlet(np.ones(S), size=(S, A))  # (s, a, s')
-R = _rng.uniform(0.0, 1.0, size=(S, A))
-END = _rng.uniform(0.05, 0.4, size=(S, A))  # probability that (s, a) terminates the episode
-PI = _rng.dirichlet(np.ones(A), size=S)  # the evaluated policy pi(a | s), stochastic
-
-
-def exact_q_pi(pi=PI, terminations=True) -> np.ndarray:
-    """Solve Q = R + gamma (1 - END) P Pi Q exactly (a linear system of S * A unknowns)."""
-    go_on = (1.0 - END) if terminations else np.ones_like(END)
-    # M[(s,a), (s',a')] = gamma * go_on[s,a] * P[s,a,s'] * pi[s',a']
-    m = GAMMA * (go_on[..., None, None] * P[..., None] * pi[None, None]).reshape(S * A, S * A)
-    return np.linalg.solve(np.eye(S * A) - m, R.reshape(-1)).reshape(S, A)
-
-
-def exact_q_star() -> np.ndarray:
-    q = np.zeros((S, A))
-    for _ in range(3000):
-        q = R + GAMMA * (1.0 - END) * (P @ q.max(axis=1))
-    return q
-
-
-@struct.dataclass
-class Params:
-    horizon: int = 500
-
-
-class EndingMDP(Environment):
-    """One-hot observations; (s, a) ends the episode with probability END[s, a]."""
-
-    def reset(self, key, params):
-        s = jax.random.randint(key, (), 0, S)
-        return jax.nn.one_hot(s, S), (s, jnp.int32(0))
-
-    def step(self, key, state, action, params):
-        s, t = state
-        k_next, k_end = jax.random.split(key)
-        s2 = jax.random.choice(k_next, S, p=jnp.asarray(P, jnp.float32)[s, action])
-        terminated = jax.random.uniform(k_end) < jnp.asarray(END, jnp.float32)[s, action]
-        t = t + 1
-        truncated = (t >= params.horizon) & ~terminated
-        reward = jnp.asarray(R, jnp.float32)[s, action]
-        return jax.nn.one_hot(s2, S), (s2, t), reward, terminated, truncated, {}
-
-    def observation_space(self, params):
-        return Box(0.0, 1.0, (S,))
-
-    def action_space(self, params):
-        return Discrete(A)
 
 
 def policy(key, obs):

@@ -73,3 +73,64 @@ def small_config(**kw) -> dqn.DQNConfig:
         eval_max_steps=30,
     )
     return dqn.DQNConfig(**{**base, **kw})
+
+
+# --------------------------------------------------------------------------------------------
+# A small MDP whose episodes end: (s, a) terminates with probability END[s, a]
+
+ENDING_S, ENDING_A, ENDING_GAMMA = 4, 3, 0.9  # its states, actions and discount
+_rng3 = np.random.default_rng(3)
+ENDING_P = _rng3.dirichlet(np.ones(ENDING_S), size=(ENDING_S, ENDING_A))  # (s, a, s')
+ENDING_R = _rng3.uniform(0.0, 1.0, size=(ENDING_S, ENDING_A))
+END = _rng3.uniform(0.05, 0.4, size=(ENDING_S, ENDING_A))  # P(the episode ends | s, a)
+PI = _rng3.dirichlet(np.ones(ENDING_A), size=ENDING_S)  # a stochastic policy pi(a | s)
+
+
+def exact_q_pi(pi=PI, terminations=True) -> np.ndarray:
+    """Solve Q = R + gamma (1 - END) P Pi Q exactly (a linear system of S * A unknowns)."""
+    go_on = (1.0 - END) if terminations else np.ones_like(END)
+    n = ENDING_S * ENDING_A
+    # M[(s,a), (s',a')] = gamma * go_on[s,a] * P[s,a,s'] * pi[s',a']
+    m = ENDING_GAMMA * (go_on[..., None, None] * ENDING_P[..., None] * pi[None, None])
+    q = np.linalg.solve(np.eye(n) - m.reshape(n, n), ENDING_R.reshape(-1))
+    return q.reshape(ENDING_S, ENDING_A)
+
+
+def exact_q_star(terminations=True) -> np.ndarray:
+    """Q* of the ending MDP by value iteration (``terminations=False``: as if none ended)."""
+    go_on = (1.0 - END) if terminations else np.ones_like(END)
+    q = np.zeros((ENDING_S, ENDING_A))
+    for _ in range(3000):
+        q = ENDING_R + ENDING_GAMMA * go_on * (ENDING_P @ q.max(axis=1))
+    return q
+
+
+@struct.dataclass
+class EndingParams:
+    horizon: int = 500
+
+
+class EndingMDP(Environment):
+    """One-hot observations; (s, a) ends the episode with probability END[s, a] (a
+    termination), and a run of ``horizon`` steps is cut (a truncation)."""
+
+    def reset(self, key, params):
+        s = jax.random.randint(key, (), 0, ENDING_S)
+        return jax.nn.one_hot(s, ENDING_S), (s, jnp.int32(0))
+
+    def step(self, key, state, action, params):
+        s, t = state
+        k_next, k_end = jax.random.split(key)
+        p = jnp.asarray(ENDING_P, jnp.float32)[s, action]
+        s2 = jax.random.choice(k_next, ENDING_S, p=p)
+        terminated = jax.random.uniform(k_end) < jnp.asarray(END, jnp.float32)[s, action]
+        t = t + 1
+        truncated = (t >= params.horizon) & ~terminated
+        reward = jnp.asarray(ENDING_R, jnp.float32)[s, action]
+        return jax.nn.one_hot(s2, ENDING_S), (s2, t), reward, terminated, truncated, {}
+
+    def observation_space(self, params):
+        return Box(0.0, 1.0, (ENDING_S,))
+
+    def action_space(self, params):
+        return Discrete(ENDING_A)
