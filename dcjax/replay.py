@@ -214,16 +214,19 @@ def update_priorities(
     ``active``, without a conditional that would copy the buffer).
 
     A transition drawn twice in one batch keeps one of its new priorities (either is a fresh
-    estimate of the same quantity).
+    estimate of the same quantity). A NaN or infinite ``td_abs`` leaves its transition's
+    priority and ``max_priority`` as they were.
     """
     raw = td_abs.astype(jnp.float32) + eps
+    # A non-finite TD error (a diverging run) changes nothing: written into max_priority it
+    # would give every later transition a NaN priority, and the sums above it with them.
+    finite = jnp.isfinite(raw)
     # Inactive updates write 0 into a padding leaf past the capacity, which is never sampled:
     # reading the old priorities to write them back made XLA copy the priority array.
-    index = jnp.where(active, index, buffer.capacity)
+    index = jnp.where(active & finite, index, buffer.capacity)
     new = jnp.where(index < buffer.capacity, raw**alpha, 0.0)
-    max_priority = jnp.where(
-        active, jnp.maximum(buffer.max_priority, jnp.max(raw)), buffer.max_priority
-    )
+    largest = jnp.max(jnp.where(finite, raw, 0.0))
+    max_priority = jnp.where(active, jnp.maximum(buffer.max_priority, largest), buffer.max_priority)
     return _set_leaves(buffer.replace(max_priority=max_priority), index, new)
 
 

@@ -66,6 +66,26 @@ def test_priorities_and_importance_weights_by_hand():
     assert float(same.max_priority) == float(buf.max_priority)
 
 
+def test_a_non_finite_td_error_cannot_poison_the_priorities():
+    alpha, eps = 0.5, 0.0
+    buf = replay.init(EXAMPLE, 4)
+    buf = replay.add(buf, batch([0, 1, 2, 3]), alpha)
+    buf = replay.update_priorities(buf, jnp.arange(4), jnp.array([1.0, 4.0, 9.0, 16.0]), alpha, eps)
+    before = np.asarray(replay.probabilities(buf))
+    bad = jnp.array([jnp.nan, jnp.inf, 25.0, -jnp.inf])
+    buf = replay.update_priorities(buf, jnp.arange(4), bad, alpha, eps)
+    # The finite error updates its transition and max_priority; the others change nothing.
+    p = np.asarray(buf.leaves.reshape(-1)[:4])
+    np.testing.assert_allclose(p, [1.0, 2.0, 5.0, 4.0])
+    assert float(buf.max_priority) == 25.0 and np.all(np.isfinite(np.asarray(buf.group_sums)))
+    assert not np.allclose(before, np.asarray(replay.probabilities(buf)))
+    # A new transition enters with a finite priority, and sampling still works.
+    buf = replay.add(buf, batch([9]), alpha)
+    assert float(buf.leaves.reshape(-1)[0]) == pytest.approx(5.0)
+    idx, _, w = replay.sample_prioritized(buf, jax.random.key(2), 16, 0.4)
+    assert np.all(np.isfinite(np.asarray(w))) and np.all(np.asarray(idx) < 4)
+
+
 def test_prioritized_sampling_frequencies_match_priority_to_the_alpha():
     alpha = 0.7
     n = 100
