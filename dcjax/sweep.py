@@ -702,6 +702,14 @@ class SweepResult:
     def final(self, name: str) -> np.ndarray:
         return self.metrics[name][:, -1]
 
+    def diverged(self) -> dict[int, int]:
+        """run -> the first chunk (1-based) after which its parameters were not finite."""
+        finite = self.metrics.get("params_finite")
+        if finite is None:
+            return {}
+        bad = np.asarray(finite) == 0
+        return {int(r): int(np.argmax(bad[r])) + 1 for r in np.flatnonzero(bad.any(axis=1))}
+
     def select(self, runs: list[int]) -> SweepResult:
         """The result of some runs only (in that order), e.g. one method of a joint sweep."""
         idx = np.asarray(runs, dtype=np.int64)

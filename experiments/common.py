@@ -18,6 +18,7 @@ import jax
 import numpy as np
 
 from dcjax import checkpoint, sweep
+from experiments.training import DIVERGED
 
 
 def write_json(path: Path, payload: dict) -> None:
@@ -135,9 +136,18 @@ def command(main):
     @functools.wraps(main)
     def run(argv=None):
         try:
-            return main(argv)
+            out = main(argv)
         except (FolderInUse, sweep.SweepTooLarge, BadResults) as err:
             raise SystemExit(f"error: {err}") from None
+        if DIVERGED:
+            listed = "; ".join(
+                f"{d['sweep']} run {d['run']} after chunk {d['chunk']}" for d in DIVERGED
+            )
+            raise SystemExit(
+                f"error: {len(DIVERGED)} run(s) diverged (non-finite parameters), their "
+                f"results kept and marked in diverged.json: {listed}"
+            )
+        return out
 
     return run
 

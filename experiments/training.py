@@ -69,7 +69,32 @@ def run_sweep(
         mode=mode,
         num_chunks=num_chunks,
     )
+    record_diverged(out, name, result, settings)
     return result
+
+
+DIVERGED: list[dict] = []  # this process's diverged runs, for the command's exit status
+DIVERGED_FILE = "diverged.json"
+
+
+def record_diverged(out: Path, name: str, result: sweep.SweepResult, settings: list[dict]):
+    """Note every run of the sweep whose parameters stopped being finite, with the chunk,
+    in ``out/diverged.json`` and for the command's exit (:func:`experiments.common.command`).
+    The sweep's other runs and every finished result are kept; a resume skips a finished
+    sweep, diverged runs included."""
+    found = [
+        {"sweep": name, "run": r, "settings": settings[r], "chunk": c}
+        for r, c in result.diverged().items()
+    ]
+    if not found:
+        return
+    DIVERGED.extend(found)
+    path = out / DIVERGED_FILE
+    known = json.loads(path.read_text()) if path.exists() else []
+    seen = {(d["sweep"], d["run"]) for d in known}
+    known += [d for d in found if (d["sweep"], d["run"]) not in seen]
+    with checkpoint.atomic_file(path, "w") as f:
+        json.dump(known, f, indent=2, default=str)
 
 
 def state_path(out: Path, name: str) -> Path:

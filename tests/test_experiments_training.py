@@ -271,3 +271,39 @@ def test_a_sweep_too_large_for_the_memory_ends_the_command_with_its_sizes(tmp_pa
     with pytest.raises(SystemExit, match=r"^error: the training state of 2 runs needs .* MB"):
         fi_exp.main(args)
     assert not list(tmp_path.iterdir())  # nothing written
+
+
+def test_a_diverged_run_is_recorded_the_others_kept_and_the_command_exits_non_zero(
+    tmp_path, monkeypatch
+):
+    import json
+    import warnings
+
+    import jax.numpy as jnp
+    from tests_helpers import N_ACTIONS, N_STATES, ChainParams, TabularMDP, small_config
+
+    from dcjax import dqn, sweep
+    from dcjax.networks import mlp_qmodel
+    from experiments import common, training
+
+    monkeypatch.setattr(training, "DIVERGED", [])
+    monkeypatch.setattr(common, "DIVERGED", training.DIVERGED)
+    cfg = small_config(total_samples=4000, eval_every=2000, train_start=500)
+    model = mlp_qmodel(jnp.zeros(N_STATES), N_ACTIONS, (8,))
+    trainer = dqn.make_train(cfg, TabularMDP(), model, ChainParams())
+    hp = sweep.stack([dqn.HParams(lr=1e-3), dqn.HParams(lr=1e36)])  # the second blows up
+    settings = [{"seed": 0}, {"seed": 1}]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        res = training.run_sweep(trainer, [0, 1], hp, settings, tmp_path, "probe", False)
+    assert res.diverged() == {1: 1}
+    assert np.all(np.isfinite(np.asarray(res.state.params[0])))  # the other run goes on
+    recorded = json.loads((tmp_path / "diverged.json").read_text())
+    assert recorded == [{"sweep": "probe", "run": 1, "settings": {"seed": 1}, "chunk": 1}]
+
+    @common.command
+    def main(argv=None):
+        return "finished"
+
+    with pytest.raises(SystemExit, match="1 run.s. diverged.*probe run 1 after chunk 1"):
+        main([])
