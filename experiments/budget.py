@@ -180,8 +180,10 @@ def run(
         write_json(path, payload)
         return payload
 
-    def sweep_budget(method, trainer, budget, schedule, lo=None, extra=None):
+    def sweep_budget(method, trainer, budget, schedule, lo=None, extra=None, total=None):
         """One budget of a method: all seeds in one program, sharing the method's compile.
+        ``budget``: the sweep's samples; ``total``: the budget it is part of (a correction's
+        ``budget`` is the correction's share), which names its files.
         Returns its wall time, the chosen networks' checkpoints and their metrics
         (``crosswalk.chosen_metrics``; None for the single networks, which are scored by
         their decomposition)."""
@@ -201,7 +203,7 @@ def run(
             hp,
             settings,
             out,
-            f"budget_{method}_{budget}",
+            f"budget_{method}_{total or budget}",
             resume_state=False,
             mode="vmap",
             num_chunks=budget // preset["eval_every"],
@@ -227,7 +229,7 @@ def run(
             trainer,
             settings,
             out,
-            f"budget_{method}_{budget}",
+            f"budget_{method}_{total or budget}",
             network,
             with_selected(extra, selected, len(seeds)),
             [f"seed{s}" for s in seeds],
@@ -304,7 +306,13 @@ def run(
         ahead["maxmin_correction"].result()
         frozen = [{"lo_checkpoint": Path(p).name} for p in singles[str(b - c)]["checkpoints"]]
         wall, paths, scored = sweep_budget(
-            "maxmin_correction", correction_trainer, c, SCHEDULES["maxmin_correction"], lo, frozen
+            "maxmin_correction",
+            correction_trainer,
+            c,
+            SCHEDULES["maxmin_correction"],
+            lo,
+            frozen,
+            total=b,
         )
         results[name] = learned_record(
             scored,
@@ -371,7 +379,7 @@ def run(
                 frozen = [{"lo_checkpoint": Path(p).name} for p in values.checkpoints[b - c]]
                 schedule = SCHEDULES["controller_correction"]
                 wall, paths, scored = sweep_budget(
-                    "controller_correction", trainer, c, schedule, lo, frozen
+                    "controller_correction", trainer, c, schedule, lo, frozen, total=b
                 )
                 results[name] = learned_record(
                     scored,

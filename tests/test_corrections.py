@@ -179,7 +179,26 @@ def test_per_agent_networks_and_vdn_shapes():
     np.testing.assert_allclose(np.asarray(boats.mix(qv[None, :, 0])), [float(jnp.mean(qv[:, 0]))])
     walkers = vdn.vdn_entities(jnp.zeros(16), cw.decompose, 4)
     pw = walkers.init(jax.random.key(0))
-    assert walkers.apply(pw, jnp.zeros((4, 22))).shape == (4,)
+    hist = jax.random.normal(jax.random.key(2), (4, 22))
+    q_walk = walkers.apply(pw, hist)
+    assert q_walk.shape == (4,)
+    # The mean of the shared network over the slots, not their sum.
+    net = vdn.QNetwork(tuple(vdn.VDN_HIDDEN), 4, dueling=False)
+    per_slot = np.stack([np.asarray(net.apply(pw, x)) for x in cw.decompose(hist)])
+    np.testing.assert_allclose(np.asarray(q_walk), per_slot.mean(0), rtol=1e-5)
+
+
+def test_the_crosswalk_fusions_are_the_ones_named():
+    """max-sum adds the single network's values over the slots, max-min takes their minimum."""
+    from experiments import crosswalk_methods as cm
+
+    single, _ = cm.single_model()
+    lo = single.init(jax.random.key(0))
+    hist = jax.random.normal(jax.random.key(3), (4, 22))
+    per_slot = np.stack([np.asarray(single.apply(lo, x, None)) for x in cw.decompose(hist)])
+    for method, reduce in (("maxsum", np.sum), ("maxmin", np.min)):
+        value = cm.q_lo(cm.FUSIONS[method])(hist, lo)
+        np.testing.assert_allclose(np.asarray(value), reduce(per_slot, axis=0), rtol=1e-5)
 
 
 def test_global_reward_shares_the_team_reward():
