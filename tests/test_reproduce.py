@@ -305,7 +305,10 @@ def test_report_structure_and_sane_numbers(reproduced):
 def test_every_saved_crosswalk_policy_reloads_and_renders(reproduced, tmp_path):
     a, _, _ = reproduced
     pareto = json.loads((a / "pareto.json").read_text())
+    assert "checkpoint" not in pareto["methods"]["controller"]["runs"][0]  # a fixed policy
     for method, entry in pareto["methods"].items():
+        if method == "controller":
+            continue
         path = a / entry["runs"][0]["checkpoint"]
         fuse = {"maxsum": "sum", "maxmin": "min"}.get(method)
         policy = load_q(path, fuse)
