@@ -25,7 +25,7 @@ from tests_helpers import (
 )
 
 from dcjax import checkpoint, dqn, sweep
-from dcjax.networks import QModel, QNetwork, dueling, mlp_qmodel, relu
+from dcjax.networks import QNetwork, dueling, mlp_qmodel, relu
 
 # --------------------------------------------------------------------------------------------
 # Hand-computed pieces
@@ -316,11 +316,7 @@ def test_dqn_learns_q_star_where_episodes_terminate():
         batch_size=64,
         huber_delta=10.0,
     )
-    table = QModel(
-        init=lambda key: {"table": jnp.zeros((ENDING_S, ENDING_A))},
-        apply=lambda params, obs, hyper=None: obs @ params["table"],
-    )
-    trainer = dqn.make_train(cfg, EndingMDP(), table, EndingParams())
+    trainer = dqn.make_train(cfg, EndingMDP(), table_qmodel(ENDING_S, ENDING_A), EndingParams())
     hp = dqn.HParams(lr=4e-3, exploration_fraction=0.0, eps_end=1.0)  # uniform behaviour
     state, _ = jax.jit(trainer.train)(jax.random.key(1), hp)
     learned = np.asarray(state.params).reshape(ENDING_S, ENDING_A)

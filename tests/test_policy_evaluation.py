@@ -10,7 +10,7 @@ import pytest
 from tests_helpers import ENDING_A as A
 from tests_helpers import ENDING_GAMMA as GAMMA
 from tests_helpers import ENDING_S as S
-from tests_helpers import PI, EndingMDP, exact_q_pi, exact_q_star
+from tests_helpers import PI, EndingMDP, exact_q_pi, exact_q_star, table_qmodel
 from tests_helpers import EndingParams as Params
 
 from dcjax import policy_evaluation as pe
@@ -22,10 +22,7 @@ def policy(key, obs):
 
 
 def table() -> QModel:
-    return QModel(
-        init=lambda key: {"table": jnp.zeros((S, A))},
-        apply=lambda params, obs, hyper=None: obs @ params["table"],
-    )
+    return table_qmodel(S, A)
 
 
 CONFIG = pe.EvaluationConfig(

@@ -52,9 +52,9 @@ class TabularMDP(Environment):
         return Discrete(N_ACTIONS)
 
 
-def table_qmodel() -> QModel:
+def table_qmodel(n_states: int = N_STATES, n_actions: int = N_ACTIONS) -> QModel:
     """A Q-table: a linear layer on one-hot states, no bias, no hidden layer."""
-    init = lambda key: {"table": jnp.zeros((N_STATES, N_ACTIONS))}
+    init = lambda key: {"table": jnp.zeros((n_states, n_actions))}
     return QModel(init=init, apply=lambda params, obs, hyper=None: obs @ params["table"])
 
 
