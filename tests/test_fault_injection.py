@@ -26,7 +26,7 @@ from dcjax.networks import mlp_qmodel
 from tests_helpers import N_ACTIONS, N_STATES, ChainParams, TabularMDP, small_config
 
 # A large replay buffer, so that writing the state takes a good share of the run.
-cfg = small_config(total_samples=16_000, eval_every=2000, train_start=500, buffer_size=400_000)
+cfg = small_config(total_samples=40_000, eval_every=2000, train_start=500, buffer_size=400_000)
 trainer = dqn.make_train(cfg, TabularMDP(), mlp_qmodel(jnp.zeros(N_STATES), N_ACTIONS, (8,)),
                          ChainParams())
 seeds, hp, settings = sweep.grid(dqn.HParams(lr=1e-3), 2)
@@ -64,12 +64,18 @@ def test_sigkill_at_random_points_keeps_the_last_checkpoint_and_resumes_identica
                     break
                 time.sleep(0.001)
         else:
-            # At a random moment after this attempt's first checkpoint.
-            while child.poll() is None and time.monotonic() < deadline:
-                if state.exists() and state.stat().st_mtime_ns != before:
-                    break
-                time.sleep(0.02)
-            time.sleep(rng.uniform(0.0, 1.0))
+            # At a random moment within a chunk, after this attempt's first two checkpoints:
+            # their gap is the chunk's time on this machine, so each such kill advances the
+            # run by two or three of its twenty chunks, however fast the machine is.
+            seen = []
+            while child.poll() is None and time.monotonic() < deadline and len(seen) < 2:
+                mtime = state.stat().st_mtime_ns if state.exists() else -1
+                if mtime != before:
+                    before = mtime
+                    seen.append(time.monotonic())
+                time.sleep(0.005)
+            if len(seen) == 2:
+                time.sleep(rng.uniform(0.0, seen[1] - seen[0]))
         if child.poll() is not None:
             break  # finished before the kill: nothing left to interrupt
         child.send_signal(signal.SIGKILL)
