@@ -275,6 +275,11 @@ class Trainer:
     train: Any  # (key, hparams) -> (state, metrics stacked over chunks)
     greedy: Any  # (flat params, obs, hyper) -> action
     unravel: Any  # flat parameter vector (TrainState.params) -> the Q-model's parameter tree
+    # The pieces inside a chunk, for the wiring tests:
+    loss: Any  # (flat params, flat target params, batch, weights (B,), hyper) -> (loss, td)
+    update: Any  # (state, hparams, key, active) -> (state, (loss, mean |td|)): one step
+    # The training and evaluation environments with their parameters (``resume_record``).
+    environment: tuple[str, str] = ("", "")
 
 
 def make_train(
@@ -564,7 +569,15 @@ def make_train(
         return jax.lax.scan(lambda s, _: chunk(s, hp), state, None, length=config.num_chunks)
 
     return Trainer(
-        config=config, init=init, chunk=chunk, train=train, greedy=greedy, unravel=unravel
+        config=config,
+        init=init,
+        chunk=chunk,
+        train=train,
+        greedy=greedy,
+        unravel=unravel,
+        loss=loss_fn,
+        update=update,
+        environment=(f"{env.describe()} {env_params!r}", f"{eval_env.describe()} {eval_params!r}"),
     )
 
 

@@ -823,6 +823,7 @@ def resume_record(trainer: Trainer, keys, hparams: HParams, settings, total: int
         "keys": _digest(keys),
         "settings": json.loads(json.dumps(settings, default=str)),
         "num_chunks": total,
+        "environment": dict(zip(("train", "eval"), trainer.environment, strict=True)),
         "code_version": code_version(),
     }
 
@@ -847,6 +848,11 @@ def check_resume(saved: dict | None, now: dict, path) -> None:
         problems.append("the runs' settings differ")
     if saved["num_chunks"] != now["num_chunks"]:
         problems.append(f"num_chunks: saved {saved['num_chunks']}, now {now['num_chunks']}")
+    for which, name in (("train", "training"), ("eval", "evaluation")):
+        # States saved before this record existed are not compared.
+        was, new = saved.get("environment", {}).get(which), now["environment"].get(which)
+        if was is not None and was != new:
+            problems.append(f"the {name} environment: saved {was}, now {new}")
     if problems:
         raise ValueError(
             f"{path} was saved by a sweep with other settings, and resuming would mix two "

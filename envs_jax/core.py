@@ -123,6 +123,18 @@ class Environment(Generic[State, Params]):
     def action_space(self, params: Params) -> Discrete | MultiDiscrete:
         raise NotImplementedError  # pragma: no cover
 
+    def describe(self) -> str:
+        """The environment's class and its settings: ``Wrapper(k=4, Inner())``. A resume
+        compares it (with the parameters) so that a run never continues in another world."""
+        inner = [v.describe() for v in vars(self).values() if isinstance(v, Environment)]
+        plain = [
+            f"{k}={getattr(v, '__name__', None) if callable(v) else v!r}"
+            for k, v in sorted(vars(self).items())
+            if isinstance(v, (bool, int, float, str, tuple)) or callable(v)
+            if not (k.startswith("_") or isinstance(v, Environment))
+        ]
+        return f"{type(self).__name__}({', '.join(plain + inner)})"
+
     def reset_where(
         self, key: jax.Array, done: jax.Array, params: Params
     ) -> tuple[jax.Array, State]:

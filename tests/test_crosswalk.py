@@ -577,7 +577,7 @@ def _two_sample_close(a, b, z=4.0):
     """Means of two samples agree within z standard errors of their difference.
 
     The seeds are fixed, so the test is deterministic; z = 4 keeps the chance that some seed
-    would fail one of the 36 comparisons by chance below 0.3%.
+    would fail one of the 60 comparisons by chance below 0.4%.
     """
     se = math.sqrt(np.var(a, ddof=1) / len(a) + np.var(b, ddof=1) / len(b))
     return abs(np.mean(a) - np.mean(b)) <= z * se + 1e-9, (np.mean(a), np.mean(b), se)
@@ -590,7 +590,7 @@ REFERENCE_CASES = [
     for policy in ("accel_0", "accel_2", "rule_based")
     # The paper's appearances are compared slot by slot below: its fixed policies once.
     if not (env == "paper" and config == "train" and policy != "rule_based")
-]
+] + [(env, "eval", "brake_2") for env in ("paper", "released_2019")]  # stops: crashes, time-outs
 
 
 @pytest.mark.slow
@@ -602,7 +602,7 @@ def test_statistically_equal_to_the_numpy_reference(env_name, config, policy_nam
         policy, theta = (lambda key, obs, theta: controller(obs, params)), None
         ref_policy, ref_episodes = reference_rule, 2500
     else:
-        index = {"accel_0": 2, "accel_2": 3}[policy_name]
+        index = {"brake_2": 1, "accel_0": 2, "accel_2": 3}[policy_name]
         policy, theta = fixed_or_random_policy(ENV.action_space(params)), index
         ref_policy, ref_episodes = index, 5000
     jax_res = make_evaluator(ENV, params, policy, 20000, params.max_steps)(
@@ -616,6 +616,8 @@ def test_statistically_equal_to_the_numpy_reference(env_name, config, policy_nam
         assert ok, (flag, detail)
     # When episodes end: time to cross (successes) and time of the collision (crashes).
     for flag in ("success", "crash"):
+        if not (jax_res.flags[flag].any() or (ref_outcomes == flag).any()):
+            continue  # neither model ends an episode this way (a braking car never crosses)
         ok, detail = _two_sample_close(
             jax_res.lengths[jax_res.flags[flag]] * 0.5, ref_lengths[ref_outcomes == flag] * 0.5
         )

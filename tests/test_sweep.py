@@ -8,13 +8,15 @@ from tests_helpers import N_ACTIONS, N_STATES, ChainParams, TabularMDP, small_co
 
 from dcjax import dqn, sweep
 from dcjax.networks import mlp_qmodel
+from envs_jax.wrappers import GlobalReward
 
 
-def _trainer(**kw):
+def _trainer(env_params=None, eval_params=None, **kw):
     cfg = small_config(total_samples=4000, eval_every=2000, train_start=500, **kw)
     return dqn.make_train(
-        cfg, TabularMDP(), mlp_qmodel(jnp.zeros(N_STATES), N_ACTIONS, (8,)), ChainParams()
-    )
+        cfg, TabularMDP(), mlp_qmodel(jnp.zeros(N_STATES), N_ACTIONS, (8,)),
+        env_params or ChainParams(), eval_params,
+    )  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -61,6 +63,27 @@ def test_a_resume_with_another_learner_config_is_refused(interrupted):
     hp = sweep.stack([dqn.HParams(lr=1e-3)] * 2)
     with pytest.raises(ValueError, match=r"config\.target_update: saved 200, now 400"):
         _resume(path, _trainer(target_update=400), seeds, hp, settings)
+
+
+@pytest.mark.parametrize(
+    "trainer, which",
+    [
+        (_trainer(env_params=ChainParams(horizon=20)), "training"),
+        (_trainer(eval_params=ChainParams(horizon=20)), "evaluation"),
+    ],
+)
+def test_a_resume_in_another_environment_is_refused(interrupted, trainer, which):
+    path, _, seeds, settings = interrupted
+    hp = sweep.stack([dqn.HParams(lr=1e-3)] * 2)
+    with pytest.raises(
+        ValueError, match=rf"the {which} environment: saved .*horizon=30.*now .*horizon=20"
+    ):
+        _resume(path, trainer, seeds, hp, settings)
+    # A wrapper's setting is part of the environment too.
+    assert (
+        GlobalReward(TabularMDP(), "sum").describe()
+        != GlobalReward(TabularMDP(), "mean").describe()
+    )
 
 
 def test_a_resume_with_fewer_chunks_than_saved_is_refused(interrupted):
