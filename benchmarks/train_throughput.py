@@ -11,7 +11,7 @@
 * the single-boat fisheries DQN (1 x 16);
 * in child processes (XLA reads its settings once, when it starts): the setting for a single
   run, one device with one XLA thread (``DCJAX_CPU_DEVICES=1 DCJAX_CPU_THREADS=1``; see
-  ``sweep.use_cpu_cores``); the map mode's five runs with one XLA thread per run
+  ``devices.use_cpu_cores``); the map mode's five runs with one XLA thread per run
   (``DCJAX_CPU_THREADS=5``: XLA's CPU thread pool is shared by all running programs, and five
   programs on two threads measured slower than on five); and the opt-in faster code for small
   networks (``DCJAX_UNROLL_THRESHOLD=50``, which rounds differently), see ``_PARTS``.
@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.env_throughput import jax_throughput
-from dcjax import dqn, sweep
+from dcjax import devices, dqn, parallel, sweep
 from dcjax.networks import mlp_qmodel
 from envs_jax import crosswalk as cw
 from envs_jax.fisheries import Fisheries, single_boat
@@ -54,7 +54,7 @@ def _time_settings(settings, repeats: int) -> list[dict]:
     hp1 = dqn.HParams(lr=1e-4, exploration_fraction=0.5, eps_end=0.01)
     cases = []
     for trainer, runs, mode in settings:
-        ex = sweep.Executor(trainer, runs, mode)
+        ex = parallel.Executor(trainer, runs, mode)
         keys = ex.spread(sweep.run_keys(list(range(runs))))
         hp = ex.spread(sweep.stack([hp1] * runs))
         state = ex.init(keys, hp)
@@ -126,8 +126,8 @@ def _rows(task: str, trainers: dict, repeats: int, settings) -> list[dict]:
         row = {
             "task": task,
             "num_envs": n,
-            "xla_cpu_threads": sweep.cpu_threads(),
-            "llvm_unroll_threshold": sweep.unroll_threshold(),
+            "xla_cpu_threads": devices.cpu_threads(),
+            "llvm_unroll_threshold": devices.unroll_threshold(),
             **timing,
         }
         rows.append(row)
@@ -160,7 +160,7 @@ def _fisheries_rows(n: int, repeats: int, run_counts) -> list[dict]:
 
 
 # Rows timed with other XLA settings, which XLA reads once when it starts, hence each in its
-# own process: part -> (environment variables for sweep.use_cpu_cores, crosswalk (runs, mode,
+# own process: part -> (environment variables for devices.use_cpu_cores, crosswalk (runs, mode,
 # num_envs) settings with None for --num-envs and "wide" for --wide-num-envs, fisheries run
 # counts).
 _PARTS = {
@@ -171,7 +171,7 @@ _PARTS = {
     ),
     # map mode: one XLA thread per run
     "thread-per-run": ({"DCJAX_CPU_THREADS": "5"}, ((5, "map", None),), (5,)),
-    # the opt-in faster code for small networks (it rounds differently: sweep.use_cpu_cores)
+    # the opt-in faster code for small networks (it rounds differently: devices.use_cpu_cores)
     "short-unrolling": (
         {"DCJAX_UNROLL_THRESHOLD": "50"},
         ((5, "vmap", None), (5, "vmap", "wide")),

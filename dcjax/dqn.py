@@ -545,7 +545,7 @@ def make_train(
             "train_episodes": sums["episodes"],
             "train_return": sums["return"] / jnp.maximum(sums["episodes"], 1),
             # 0 once training has diverged (sweep.run warns): with XLA's fast CPU min / max
-            # (sweep.use_cpu_cores) a NaN need not reach the loss.
+            # (devices.use_cpu_cores) a NaN need not reach the loss.
             "params_finite": jnp.all(jnp.isfinite(state.params)).astype(jnp.float32),
             **{f"eval_{k}": v for k, v in evaluate(k_eval, state.params, hp.q).items()},
         }

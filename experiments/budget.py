@@ -36,7 +36,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from dcjax import checkpoint, stats, sweep  # noqa: E402
+from dcjax import checkpoint, parallel, stats, sweep  # noqa: E402
 from dcjax.networks import zero_params  # noqa: E402
 from envs_jax import crosswalk as cw  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
@@ -263,7 +263,7 @@ def run(
         if any(f"{method}@{b}" not in results for b in preset["budgets"]):
             lo = blank if method == "maxmin_correction" else None
             hp = sweep.stack([cm.hparams(*SCHEDULES[method], lo)] * len(seeds))
-            ahead[method] = sweep.compile_ahead(trainer, sweep.run_keys(seeds), hp, "vmap")
+            ahead[method] = parallel.compile_ahead(trainer, sweep.run_keys(seeds), hp, "vmap")
 
     for b in needed:
         if str(b) not in singles:

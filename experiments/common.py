@@ -17,7 +17,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from dcjax import checkpoint, sweep
+from dcjax import checkpoint, devices, memory
 from experiments.training import DIVERGED
 
 
@@ -137,7 +137,7 @@ def command(main):
     def run(argv=None):
         try:
             out = main(argv)
-        except (FolderInUse, sweep.SweepTooLarge, BadResults) as err:
+        except (FolderInUse, memory.SweepTooLarge, BadResults) as err:
             raise SystemExit(f"error: {err}") from None
         if DIVERGED:
             listed = "; ".join(
@@ -225,7 +225,7 @@ def use_all_cores() -> int:
     so that sweeps spread their runs over the cores (``DCJAX_CPU_DEVICES=N`` for N devices;
     ``DCJAX_CPU_THREADS=T`` sizes XLA's thread pool: ``DCJAX_CPU_DEVICES=1 DCJAX_CPU_THREADS=1``
     is the fastest setting for a single training run; ``DCJAX_UNROLL_THRESHOLD=50`` the faster
-    code for small networks, which rounds differently: see ``sweep.use_cpu_cores``)."""
+    code for small networks, which rounds differently: see ``devices.use_cpu_cores``)."""
     settings = {}
     for name, arg, parse in (
         ("DCJAX_CPU_DEVICES", "count", positive_int),
@@ -238,7 +238,7 @@ def use_all_cores() -> int:
                 settings[arg] = parse(value)
             except argparse.ArgumentTypeError as e:
                 raise SystemExit(f"{name}: {e}") from None
-    return sweep.use_cpu_cores(**settings)
+    return devices.use_cpu_cores(**settings)
 
 
 # The instruction-set extensions XLA's CPU compiler can target: they change float rounding.

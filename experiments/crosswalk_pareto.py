@@ -42,7 +42,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from dcjax import checkpoint, dqn, sweep  # noqa: E402
+from dcjax import checkpoint, dqn, parallel, sweep  # noqa: E402
 from dcjax.evaluate import make_evaluator  # noqa: E402
 from dcjax.networks import zero_params  # noqa: E402
 from envs_jax import crosswalk as cw  # noqa: E402
@@ -355,7 +355,7 @@ def run(
         )
 
     ahead = {
-        m: sweep.compile_ahead(
+        m: parallel.compile_ahead(
             trainers[m],
             sweep.run_keys(seeds),
             stacked_hparams(

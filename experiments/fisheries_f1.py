@@ -41,7 +41,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from dcjax import corrections, dqn, fusion, planning, sweep, vdn  # noqa: E402
+from dcjax import corrections, dqn, fusion, parallel, planning, sweep, vdn  # noqa: E402
 from dcjax.evaluate import fixed_or_random_policy, make_evaluator, switch_policy  # noqa: E402
 from dcjax.networks import per_agent_qmodel, zero_params  # noqa: E402
 from envs_jax.fisheries import Fisheries, multi_boat, single_boat  # noqa: E402
@@ -414,7 +414,7 @@ def figure(
     for name, (trainer, variants) in programs.items():
         if pending := todo(variants(None)):
             seeds_all, hp = sweep_inputs(pending)
-            ahead[name] = sweep.compile_ahead(trainer, sweep.run_keys(seeds_all), hp, "vmap")
+            ahead[name] = parallel.compile_ahead(trainer, sweep.run_keys(seeds_all), hp, "vmap")
 
     def learned(name, single_params):
         """Train a program's unfinished variants as one sweep, then record each method."""

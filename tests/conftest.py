@@ -1,12 +1,12 @@
-"""The test processes compile with the commands' XLA settings (``sweep.use_cpu_cores``, which
+"""The test processes compile with the commands' XLA settings (``devices.use_cpu_cores``, which
 every command calls first), so a run started by a command and resumed here, or compared with
 one here, rounds the same way."""
 
 from collections import Counter
 
-from dcjax import sweep
+from dcjax import devices
 
-sweep.use_cpu_cores(1)
+devices.use_cpu_cores(1)
 
 # The longest file first: test_reproduce.py's fixture runs the whole pipeline twice (4-7
 # minutes, most of the suite's critical path), so it should start at once, beside the rest.

@@ -24,7 +24,7 @@ from tests_helpers import (
     table_qmodel,
 )
 
-from dcjax import checkpoint, dqn, sweep
+from dcjax import checkpoint, devices, dqn, memory, parallel, run_log, sweep
 from dcjax.networks import QNetwork, dueling, mlp_qmodel, relu
 
 # --------------------------------------------------------------------------------------------
@@ -187,22 +187,22 @@ def test_a_sweep_too_large_for_the_memory_left_is_refused_before_compiling(monke
     one = jax.eval_shape(trainer.init, keys[0], jax.tree.map(lambda x: x[0], hp))
     per_run = sum(np.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(one))
     assert per_run > 50_000  # mostly its replay buffer
-    monkeypatch.setattr(sweep.Executor, "init", lambda *a: pytest.fail("started training"))
-    monkeypatch.setattr(sweep.Executor, "train", lambda *a: pytest.fail("started training"))
-    monkeypatch.setattr(sweep, "available_memory", lambda: 2 * per_run)
+    monkeypatch.setattr(parallel.Executor, "init", lambda *a: pytest.fail("started training"))
+    monkeypatch.setattr(parallel.Executor, "train", lambda *a: pytest.fail("started training"))
+    monkeypatch.setattr(memory, "available_memory", lambda: 2 * per_run)
     monkeypatch.delenv("DCJAX_MEMORY_CHECK", raising=False)
-    for mode, runs in (("map", 3), ("vmap", sweep.padded_runs(3))):
+    for mode, runs in (("map", 3), ("vmap", parallel.padded_runs(3))):
         with pytest.raises(MemoryError, match=f"state of {runs} runs needs .* MB per run"):
             sweep.run(trainer, keys, hp, progress=False, mode=mode)
         with pytest.raises(MemoryError, match="fewer runs at a time"):
             sweep.train(trainer, keys, hp, mode=mode)
     monkeypatch.setenv("DCJAX_MEMORY_CHECK", "0")  # the user's choice: no check
-    sweep.check_memory(one, 10**6)
+    memory.check_memory(one, 10**6)
     monkeypatch.delenv("DCJAX_MEMORY_CHECK")
     with pytest.raises(MemoryError, match="DCJAX_MEMORY_CHECK=0"):
-        sweep.check_memory(one, 10**6)
-    monkeypatch.setattr(sweep, "available_memory", lambda: None)  # not Linux: no check
-    sweep.check_memory(one, 10**6)
+        memory.check_memory(one, 10**6)
+    monkeypatch.setattr(memory, "available_memory", lambda: None)  # not Linux: no check
+    memory.check_memory(one, 10**6)
 
 
 def test_the_memory_left_is_the_kernels_estimate_capped_by_the_containers_limit(tmp_path):
@@ -211,17 +211,17 @@ def test_the_memory_left_is_the_kernels_estimate_capped_by_the_containers_limit(
     (proc / "meminfo").write_text("MemTotal: 16000000 kB\nMemAvailable:    8000000 kB\n")
     (proc / "self" / "cgroup").write_text("0::/\n")
     cgroup.mkdir()
-    assert sweep.available_memory(proc, cgroup) == 8_192_000_000  # no limit readable
+    assert memory.available_memory(proc, cgroup) == 8_192_000_000  # no limit readable
     (cgroup / "memory.max").write_text("max\n")
     (cgroup / "memory.current").write_text("1000\n")
-    assert sweep.available_memory(proc, cgroup) == 8_192_000_000  # v2, unlimited
+    assert memory.available_memory(proc, cgroup) == 8_192_000_000  # v2, unlimited
     (cgroup / "memory.max").write_text("3000000000\n")
-    assert sweep.available_memory(proc, cgroup) == 3_000_000_000 - 1000  # v2 limit
+    assert memory.available_memory(proc, cgroup) == 3_000_000_000 - 1000  # v2 limit
     # The group's page cache (checkpoints just written) counts as free, its shared memory not
     (cgroup / "memory.current").write_text("2500000000\n")
     stat = "anon 400000000\nshmem 100000000\nactive_file 1500000000\ninactive_file 500000000\n"
     (cgroup / "memory.stat").write_text(stat)
-    assert sweep.available_memory(proc, cgroup) == 3_000_000_000 - 500_000_000
+    assert memory.available_memory(proc, cgroup) == 3_000_000_000 - 500_000_000
     # cgroup v1, the process in a nested group whose limit is lower than its parent's
     (proc / "self" / "cgroup").write_text("4:memory:/jobs/a\n1:cpu:/\nnot a cgroup line\n")
     (cgroup / "memory.max").unlink()
@@ -231,11 +231,11 @@ def test_the_memory_left_is_the_kernels_estimate_capped_by_the_containers_limit(
         (where / "memory.limit_in_bytes").write_text(f"{limit}\n")
         (where / "memory.usage_in_bytes").write_text("700000000\n")
     (nested / "memory.stat").write_text("cache 300000000\ntotal_inactive_file 200000000\n")
-    assert sweep.available_memory(proc, cgroup) == 1_500_000_000
+    assert memory.available_memory(proc, cgroup) == 1_500_000_000
     (proc / "meminfo").unlink()
-    assert sweep.available_memory(proc, cgroup) == 1_500_000_000
-    assert sweep.available_memory(tmp_path / "none", tmp_path / "none") is None
-    real = sweep.available_memory()
+    assert memory.available_memory(proc, cgroup) == 1_500_000_000
+    assert memory.available_memory(tmp_path / "none", tmp_path / "none") is None
+    real = memory.available_memory()
     assert real is None or real > 0
 
 
@@ -247,7 +247,7 @@ def test_a_sweep_needs_one_row_of_hparams_per_key():
     for start in (
         lambda: sweep.run(trainer, keys, three, progress=False),
         lambda: sweep.train(trainer, keys, three),
-        lambda: sweep.compile_ahead(trainer, keys, three),
+        lambda: parallel.compile_ahead(trainer, keys, three),
     ):
         with pytest.raises(ValueError, match=r"hparams\.lr has shape \(3,\).* of 2, one row"):
             start()
@@ -438,9 +438,9 @@ def test_keep_best_keeps_the_best_evaluations_parameters_and_changes_nothing_els
         np.testing.assert_array_equal(res.metrics["best_score"][run], running_max)
     # Run 1 again, chunk by chunk, with the programs the sweep compiled.
     hp1 = jax.tree.map(lambda x: x[1], hp)
-    state = sweep._single(kept.init)(keys[1], hp1)
+    state = parallel._single(kept.init)(keys[1], hp1)
     for _ in range(best[1] + 1):
-        state, _ = sweep._single(kept.chunk, True)(state, hp1)
+        state, _ = parallel._single(kept.chunk, True)(state, hp1)
     np.testing.assert_array_equal(np.asarray(res.state.best.params[1]), np.asarray(state.params))
     # The state of an interrupted run without the snapshot does not resume with it.
     plain_state = tmp_path / "plain_state.npz"
@@ -457,7 +457,7 @@ def test_state_checkpoints_come_by_chunks_or_by_time(tmp_path, monkeypatch):
     clock = [0.0]  # seconds that training (and saving) take, as the schedule sees them
     took = {"chunk": 0.0, "save": 0.0}
     saved: list[int] = []
-    real_save, real_chunk = checkpoint.save, sweep.Executor.chunk
+    real_save, real_chunk = checkpoint.save, parallel.Executor.chunk
 
     def timed_save(path, tree, config=None):
         saved.append(config["chunk"])
@@ -469,7 +469,7 @@ def test_state_checkpoints_come_by_chunks_or_by_time(tmp_path, monkeypatch):
         return real_chunk(self, state, hparams)
 
     monkeypatch.setattr(checkpoint, "save", timed_save)
-    monkeypatch.setattr(sweep.Executor, "chunk", timed_chunk)
+    monkeypatch.setattr(parallel.Executor, "chunk", timed_chunk)
     monkeypatch.setattr(sweep, "_now", lambda: clock[0])
     for kwargs, chunk_s, save_s, chunks in (
         ({"checkpoint_every": 3}, 100.0, 0.0, [3, 4]),
@@ -496,7 +496,7 @@ def test_results_files_are_written_whole_with_the_umasks_permissions(tmp_path):
     try:
         checkpoint.save(tmp_path / "ck.npz", {"w": jnp.ones(3)}, {"a": 1})
         write_json(tmp_path / "r.json", {"a": 1})
-        sweep._write_csv(tmp_path / "m.csv", {"loss": np.ones((1, 2))}, [{}])
+        run_log.write_csv(tmp_path / "m.csv", {"loss": np.ones((1, 2))}, [{}])
     finally:
         os.umask(old)
     for name in ("ck.npz", "r.json", "m.csv"):  # mkstemp's own would be 0o600
@@ -510,13 +510,13 @@ def test_results_files_are_written_whole_with_the_umasks_permissions(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ck.npz", "m.csv", "r.json"]
 
 
-@pytest.mark.parametrize("mode", sweep.MODES)
+@pytest.mark.parametrize("mode", parallel.MODES)
 def test_compile_ahead_compiles_what_run_then_uses(caplog, mode):
     trainer = _small_trainer.__wrapped__(total=4000, chunk=2000)  # compiled by no other test
     seeds, hp, settings = sweep.grid(dqn.HParams(lr=1e-3), 2)
     keys = sweep.run_keys(seeds)
     placeholder = sweep.stack([dqn.HParams(lr=0.5)] * 2)  # only the shapes matter
-    sweep.compile_ahead(trainer, keys, placeholder, mode=mode).result()
+    parallel.compile_ahead(trainer, keys, placeholder, mode=mode).result()
     with jax.log_compiles(), caplog.at_level(logging.WARNING):
         res = sweep.run(trainer, keys, hp, settings=settings, progress=False, mode=mode)
     compiled = [r.getMessage() for r in caplog.records if "XLA compilation" in r.getMessage()]
@@ -524,7 +524,7 @@ def test_compile_ahead_compiles_what_run_then_uses(caplog, mode):
     assert res.metrics["eval_score"].shape == (2, 2)
     assert np.all(np.isfinite(np.asarray(res.state.params)))
     with pytest.raises(ValueError, match="mode="):
-        sweep.compile_ahead(trainer, keys, hp, mode="pmap")
+        parallel.compile_ahead(trainer, keys, hp, mode="pmap")
 
 
 def test_checkpoint_refuses_a_different_architecture(tmp_path):
@@ -584,14 +584,14 @@ def test_sweep_sharded_over_two_devices_equals_one_device(tmp_path):
     script = textwrap.dedent(
         f"""
         import jax, numpy as np
-        from dcjax import dqn, sweep
-        assert sweep.use_cpu_cores(2) == 2
+        from dcjax import devices, dqn, parallel, sweep
+        assert devices.use_cpu_cores(2) == 2
         import sys; sys.path.insert(0, "tests")
         from test_dqn import _small_trainer
         trainer = _small_trainer(total=4000, chunk=2000)
         seeds, hp, _ = sweep.grid(dqn.HParams(lr=1e-3), 3)
         keys = sweep.run_keys(seeds)
-        assert sweep.padded_runs(3) == 4
+        assert parallel.padded_runs(3) == 4
         state, metrics = sweep.train(trainer, keys, hp)
         assert np.asarray(state.params).shape[0] == 3 and metrics["loss"].shape[0] == 3
         one = jax.devices()[0]
@@ -620,9 +620,9 @@ def test_sweep_sharded_over_two_devices_equals_one_device(tmp_path):
     expect = np.load(tmp_path / "params.npy")
     np.testing.assert_array_equal(np.asarray(resumed.state.params), expect)
     with pytest.raises(ValueError, match="count"):
-        sweep.use_cpu_cores(0)
+        devices.use_cpu_cores(0)
     with pytest.warns(UserWarning, match="before the first JAX computation"):
-        assert sweep.use_cpu_cores(3) == 1  # JAX already runs here: nothing changes
+        assert devices.use_cpu_cores(3) == 1  # JAX already runs here: nothing changes
     assert len(jax.devices()) == 1
 
 
@@ -642,9 +642,9 @@ def test_the_commands_device_setting(monkeypatch):
     with pytest.warns(UserWarning, match="threads=1"):  # too late here: JAX runs already
         assert use_all_cores() == 1
     with pytest.raises(ValueError, match="threads"):
-        sweep.use_cpu_cores(1, threads=0)
+        devices.use_cpu_cores(1, threads=0)
     with pytest.raises(ValueError, match="unroll_threshold"):
-        sweep.use_cpu_cores(1, unroll_threshold=-1)
+        devices.use_cpu_cores(1, unroll_threshold=-1)
     monkeypatch.setenv("DCJAX_UNROLL_THRESHOLD", "-3")
     with pytest.raises(SystemExit, match="DCJAX_UNROLL_THRESHOLD"):
         use_all_cores()
@@ -654,10 +654,10 @@ def test_the_commands_device_setting(monkeypatch):
         assert use_all_cores() == 1
     monkeypatch.delenv("DCJAX_UNROLL_THRESHOLD")
     monkeypatch.setenv("PJRT_NPROC", "3")  # what XLA reads, as the benchmark reports it
-    assert sweep.cpu_threads() == 3
+    assert devices.cpu_threads() == 3
     monkeypatch.delenv("PJRT_NPROC")
     monkeypatch.delenv("NPROC", raising=False)
-    assert sweep.cpu_threads() == os.cpu_count()
+    assert devices.cpu_threads() == os.cpu_count()
 
 
 def test_the_thread_setting_reaches_xla_before_it_starts():
@@ -667,8 +667,8 @@ def test_the_thread_setting_reaches_xla_before_it_starts():
         warnings.simplefilter("error")
         os.environ.pop("PJRT_NPROC", None)
         os.environ.pop("XLA_FLAGS", None)  # as set for this test process (conftest.py)
-        from dcjax import sweep
-        assert sweep.use_cpu_cores(1, threads=1) == 1
+        from dcjax import devices
+        assert devices.use_cpu_cores(1, threads=1) == 1
         assert os.environ["PJRT_NPROC"] == "1"
         assert "--xla_cpu_enable_fast_min_max=true" in os.environ["XLA_FLAGS"].split()
         unroll = "--xla_backend_extra_options=-unroll-threshold=50"
@@ -694,7 +694,7 @@ def test_the_thread_setting_reaches_xla_before_it_starts():
 
 
 def test_a_backend_option_is_added_unless_the_user_set_it():
-    add = lambda flags: sweep._with_backend_option(flags, "-k", "5")
+    add = lambda flags: devices._with_backend_option(flags, "-k", "5")
     assert add("") == "--xla_backend_extra_options=-k=5"
     assert add("--b=1") == "--b=1 --xla_backend_extra_options=-k=5"
     assert add("--xla_backend_extra_options=-j=1 --b=1") == (
@@ -705,7 +705,7 @@ def test_a_backend_option_is_added_unless_the_user_set_it():
 
 
 def test_disabling_an_xla_pass_keeps_the_users_flags():
-    add = sweep._with_disabled_pass
+    add = devices._with_disabled_pass
     assert add("", "p") == "--xla_disable_hlo_passes=p"
     assert add("--xla_force_host_platform_device_count=2", "p") == (
         "--xla_force_host_platform_device_count=2 --xla_disable_hlo_passes=p"
@@ -715,7 +715,7 @@ def test_disabling_an_xla_pass_keeps_the_users_flags():
 
 
 def test_an_xla_flag_is_added_unless_the_user_set_it():
-    add = sweep._with_flag
+    add = devices._with_flag
     assert add("", "--a=true") == "--a=true"
     assert add("--b=1", "--a=true") == "--b=1 --a=true"
     assert add("--a=false --b=1", "--a=true") == "--a=false --b=1"
@@ -745,9 +745,9 @@ def test_a_shorter_budget_in_a_longer_program_is_the_shorter_run():
     np.testing.assert_array_equal(part.metrics["epsilon"], short.metrics["epsilon"])
     np.testing.assert_array_equal(part.metrics["eval_score"], short.metrics["eval_score"])
     # The compiled chunk is shared: the same trainer's program is not built again.
-    for mode in sweep.MODES:
-        ex = sweep.Executor(long_trainer, 2, mode)
-        assert ex._chunk is sweep.Executor(long_trainer, 2, mode)._chunk
+    for mode in parallel.MODES:
+        ex = parallel.Executor(long_trainer, 2, mode)
+        assert ex._chunk is parallel.Executor(long_trainer, 2, mode)._chunk
     with pytest.raises(ValueError, match="num_chunks"):
         sweep.run(long_trainer, keys, hp_b, progress=False, num_chunks=0)
     with pytest.raises(ValueError, match="schedule_samples"):
@@ -776,8 +776,8 @@ def test_unrolled_threefry_gives_the_same_bits():
         key = jax.random.key(7)
         rolled = [np.asarray(x) for x in jax.jit(draw)(key)]
         assert " while(" in jax.jit(draw).lower(key).compile().as_text()
-        from dcjax import sweep
-        assert sweep.unroll_threefry_on_cpu()
+        from dcjax import devices
+        assert devices.unroll_threefry_on_cpu()
         again = lambda k: draw(k)  # a new function: traced and lowered anew
         assert " while(" not in jax.jit(again).lower(key).compile().as_text()
         for a, b in zip(rolled, jax.jit(again)(key)):

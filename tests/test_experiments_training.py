@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dcjax import checkpoint
+from dcjax import checkpoint, memory
 from dcjax.networks import mlp_qmodel
 from experiments import crosswalk as cw_exp
 from experiments import fisheries as fi_exp
@@ -263,9 +263,8 @@ def test_a_results_folder_takes_one_command_at_a_time(tmp_path):
 
 
 def test_a_sweep_too_large_for_the_memory_ends_the_command_with_its_sizes(tmp_path, monkeypatch):
-    from dcjax import sweep
 
-    monkeypatch.setattr(sweep, "available_memory", lambda: 1_000_000)
+    monkeypatch.setattr(memory, "available_memory", lambda: 1_000_000)
     monkeypatch.delenv("DCJAX_MEMORY_CHECK", raising=False)
     args = ["single", "--seeds", "2", "--budget", "2000", "--out", str(tmp_path)]
     with pytest.raises(SystemExit, match=r"^error: the training state of 2 runs needs .* MB"):

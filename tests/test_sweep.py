@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import pytest
 from tests_helpers import N_ACTIONS, N_STATES, ChainParams, TabularMDP, small_config
 
-from dcjax import dqn, sweep
+from dcjax import dqn, resume, sweep
 from dcjax.networks import mlp_qmodel
 from envs_jax.wrappers import GlobalReward
 
@@ -98,7 +98,7 @@ def test_a_resume_with_the_same_settings_goes_on_and_a_new_code_version_is_repor
 ):
     path, trainer, seeds, settings = interrupted
     hp = sweep.stack([dqn.HParams(lr=1e-3)] * 2)
-    monkeypatch.setattr(sweep, "code_version", lambda: "another-commit")
+    monkeypatch.setattr(resume, "code_version", lambda: "another-commit")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         res = _resume(path, trainer, seeds, hp, settings, save_last=False)
