@@ -3,11 +3,13 @@
 import json
 import zipfile
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from dcjax import checkpoint
+from dcjax.networks import mlp_qmodel
 
 
 def _rewrite_record(path, edit):
@@ -63,3 +65,41 @@ def test_a_corrupted_array_member_gets_a_clear_error(tmp_path):
             z.writestr(name, blob)
     with pytest.raises(ValueError, match="is not a readable dcjax checkpoint"):
         checkpoint.restore(path, {"w": jnp.zeros(1000)})
+
+
+def test_checkpoint_refuses_a_different_architecture(tmp_path):
+    small = mlp_qmodel(jnp.zeros(4), 3, (8,))
+    big = mlp_qmodel(jnp.zeros(4), 3, (16,))
+    path = checkpoint.save(tmp_path / "net.npz", small.init(jax.random.key(0)), {"hidden": [8]})
+    restored, config = checkpoint.restore(path, small.init(jax.random.key(1)))
+    assert config == {"hidden": [8]}
+    np.testing.assert_array_equal(
+        np.asarray(restored["params"]["MLP_0"]["Dense_0"]["kernel"]),
+        np.asarray(small.init(jax.random.key(0))["params"]["MLP_0"]["Dense_0"]["kernel"]),
+    )
+    with pytest.raises(
+        ValueError,
+        match=r"Dense_0/kernel: stored float32\[4, 8\], expected "
+        r"float32\[4, 16\]",
+    ):
+        checkpoint.restore(path, big.init(jax.random.key(0)))
+    with pytest.raises(FileNotFoundError):
+        checkpoint.restore(tmp_path / "missing.npz", small.init(jax.random.key(0)))
+
+
+def test_a_file_that_is_not_a_checkpoint_is_named_in_the_error(tmp_path):
+    good = checkpoint.save(tmp_path / "net.npz", {"w": jnp.ones(3)}, {"hidden": [8]})
+    (tmp_path / "truncated.npz").write_bytes(good.read_bytes()[:200])
+    np.savez(tmp_path / "other.npz", w=np.ones(3))  # another program's arrays, no record
+    (tmp_path / "text.npz").write_text("not an archive")
+    restore = lambda p: checkpoint.restore(p, {"w": jnp.ones(3)})
+    for name in ("truncated", "other", "text"):
+        for load in (checkpoint.read_config, restore):
+            with pytest.raises(ValueError, match=rf"{name}\.npz is not a readable dcjax"):
+                load(tmp_path / f"{name}.npz")
+    with pytest.raises(FileNotFoundError, match="no checkpoint at"):
+        checkpoint.read_config(tmp_path / "missing.npz")
+    (tmp_path / "checkpoints").mkdir()  # the folder given instead of one of its files
+    with pytest.raises(ValueError, match="checkpoints is a directory, not a dcjax checkpoint"):
+        checkpoint.read_config(tmp_path / "checkpoints")
+    assert checkpoint.read_config(good) == {"hidden": [8]}

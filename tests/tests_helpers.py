@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+import functools
+import os
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
 from dcjax import dqn
-from dcjax.networks import QModel
+from dcjax.networks import QModel, mlp_qmodel
 from envs_jax.core import Box, Discrete, Environment
 
 N_STATES, N_ACTIONS, GAMMA = 4, 2, 0.8
@@ -134,3 +139,32 @@ class EndingMDP(Environment):
 
     def action_space(self, params):
         return Discrete(ENDING_A)
+
+
+# --------------------------------------------------------------------------------------------
+# Shared by the sweep, parallel and device tests
+
+
+@functools.cache
+def small_trainer(total=4000, chunk=2000, keep_best=False):
+    """A small MLP on the tabular MDP: quick to compile, and its runs depend on every source
+    of randomness (initialisation, exploration, transitions, replay sampling).
+
+    Cached, so that the tests of one worker share its compiled programs (``sweep`` caches
+    them by trainer); ``small_trainer.__wrapped__`` builds a new one."""
+    env, params = TabularMDP(), ChainParams()
+    cfg = small_config(total_samples=total, eval_every=chunk, train_start=500, keep_best=keep_best)
+    return dqn.make_train(cfg, env, mlp_qmodel(jnp.zeros(N_STATES), N_ACTIONS, (8,)), params)
+
+
+def run_ok(script: str, timeout: int) -> None:
+    """Run ``script`` in a fresh interpreter (its own JAX devices) from the project root;
+    it must print ok."""
+    out = subprocess.run(
+        [sys.executable, "-c", script],
+        capture_output=True,
+        text=True,
+        cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+        timeout=timeout,
+    )
+    assert out.returncode == 0 and "ok" in out.stdout, out.stderr[-3000:]
