@@ -521,7 +521,11 @@ def write_md(payload: dict, path: Path) -> None:
             f"| {cell} | {_ci(r['score'], 1, 2)} | {_delta(r.get('score_vs_default'), 1, 2)} |"
         )
     if "wall_time_s" in payload:
-        lines += ["", f"Wall time: {payload['wall_time_s'] / 60:.1f} min."]
+        lines += [
+            "",
+            f"Wall time of the invocation that finished it: {payload['wall_time_s'] / 60:.1f} "
+            "min (a resumed run's earlier invocations are not counted).",
+        ]
     path.write_text("\n".join(lines) + "\n")
 
 
