@@ -12,7 +12,14 @@ import numpy as np
 import pytest
 from flax import struct
 from jax.flatten_util import ravel_pytree
-from tests_helpers import N_ACTIONS, N_STATES, ChainParams, TabularMDP, small_config
+from tests_helpers import (
+    N_ACTIONS,
+    N_STATES,
+    ChainParams,
+    TabularMDP,
+    small_config,
+    table_qmodel,
+)
 
 from dcjax import corrections, dqn, replay, vdn
 from dcjax.networks import QModel, mlp_qmodel, per_agent_qmodel
@@ -61,13 +68,11 @@ class AgentsMDP(Environment):
         return MultiDiscrete(K, A)
 
 
-def random_table(*shape) -> QModel:
-    """A Q-table with random entries (one per agent when ``shape`` has three axes)."""
-    init = lambda key: {"table": jax.random.normal(key, shape)}
-    if len(shape) == 2:
-        return QModel(init=init, apply=lambda p, obs, hyper=None: obs @ p["table"])
+def agents_table() -> QModel:
+    """One random Q-table per agent of the multi-agent MDP: (K, A) values."""
     return QModel(
-        init=init, apply=lambda p, obs, hyper=None: jnp.einsum("s,ksa->ka", obs, p["table"])
+        init=lambda key: {"table": jax.random.normal(key, (K, N_STATES, A))},
+        apply=lambda p, obs, hyper=None: jnp.einsum("s,ksa->ka", obs, p["table"]),
     )
 
 
@@ -118,7 +123,7 @@ def weighted_loss(td, weights, delta):
     return float(np.mean(np.asarray(weights) * per_example))
 
 
-def two_param_sets(trainer, model, seed=0):
+def two_param_sets(model, seed=0):
     flat, _ = ravel_pytree(model.init(jax.random.key(seed)))
     target, _ = ravel_pytree(model.init(jax.random.key(seed + 1)))
     return flat, target
@@ -129,10 +134,10 @@ def two_param_sets(trainer, model, seed=0):
 
 
 def test_the_loss_is_the_importance_weighted_huber_of_the_double_dqn_td_error():
-    model = random_table(N_STATES, N_ACTIONS)
+    model = table_qmodel(random=True)
     cfg = small_config(huber_delta=0.5)
     trainer = dqn.make_train(cfg, TabularMDP(), model, ChainParams())
-    flat, target = two_param_sets(trainer, model)
+    flat, target = two_param_sets(model)
     rng = np.random.default_rng(1)
     batch = batch_of(12, rng)
     weights = jnp.asarray(rng.uniform(0.1, 1.0, 12), jnp.float32)
@@ -151,11 +156,11 @@ def test_the_loss_is_the_importance_weighted_huber_of_the_double_dqn_td_error():
 
 def test_the_regulariser_is_added_to_the_loss_with_each_runs_lambda():
     q_lo = lambda obs: obs @ jnp.asarray(Q_LO, jnp.float32)
-    delta = random_table(N_STATES, N_ACTIONS)
+    delta = table_qmodel(random=True)
     model = corrections.corrected(q_lo, delta, weight=1.0, regularization=0.3)
     cfg = small_config()
     trainer = dqn.make_train(cfg, TabularMDP(), model, ChainParams())
-    flat, target = two_param_sets(trainer, model)
+    flat, target = two_param_sets(model)
     rng = np.random.default_rng(2)
     batch = batch_of(10, rng)
     weights = jnp.ones(10, jnp.float32)
@@ -180,7 +185,7 @@ def test_vdn_measures_the_td_error_on_the_team_mean_with_the_mean_reward():
     )
     cfg = small_config()
     trainer = dqn.make_train(cfg, env, model, params)
-    flat, target = two_param_sets(trainer, model)
+    flat, target = two_param_sets(model)
     rng = np.random.default_rng(3)
     batch = batch_of(9, rng, agents=K, reward_shape=(K,))
     weights = jnp.ones(9, jnp.float32)
@@ -207,7 +212,7 @@ def test_decomposed_dqn_has_one_td_error_per_agent_and_priorities_from_their_mea
     rng = np.random.default_rng(4)
     stored = batch_of(40, rng, agents=K)
     buffer = replay.add(state.buffer, stored, cfg.per_alpha)
-    state = state.replace(buffer=buffer, target_params=two_param_sets(trainer, model, 5)[1])
+    state = state.replace(buffer=buffer, target_params=two_param_sets(model, 5)[1])
     key = jax.random.key(9)
     index, batch, weights = replay.sample_prioritized(buffer, key, cfg.batch_size, cfg.per_beta)
     td, _ = reference_td(trainer, model, state.params, state.target_params, batch, cfg.discount)
@@ -251,7 +256,7 @@ def test_an_update_is_adam_on_the_clipped_gradient_of_the_weighted_loss():
     state = trainer.init(jax.random.key(0), hp)
     rng = np.random.default_rng(5)
     buffer = replay.add(state.buffer, batch_of(48, rng), cfg.per_alpha)
-    state = state.replace(buffer=buffer, target_params=two_param_sets(trainer, model, 3)[1])
+    state = state.replace(buffer=buffer, target_params=two_param_sets(model, 3)[1])
     params = [np.asarray(state.params, np.float64)]
     raw, clipped = [], []
     grad = jax.grad(lambda p, target, batch, w: trainer.loss(p, target, batch, w, None)[0])
@@ -331,7 +336,7 @@ def test_the_target_network_is_copied_after_the_update_when_samples_cross_a_mult
 def test_the_boats_explore_jointly():
     """With probability epsilon every agent acts at random at once, not each on its own."""
     env, params = AgentsMDP(), AgentsParams()
-    model = random_table(K, N_STATES, A)
+    model = agents_table()
     eps, n = 0.5, 16
     # Learning never starts: the greedy actions stay those of the initial table.
     cfg = small_config(

@@ -57,9 +57,14 @@ class TabularMDP(Environment):
         return Discrete(N_ACTIONS)
 
 
-def table_qmodel(n_states: int = N_STATES, n_actions: int = N_ACTIONS) -> QModel:
-    """A Q-table: a linear layer on one-hot states, no bias, no hidden layer."""
-    init = lambda key: {"table": jnp.zeros((n_states, n_actions))}
+def table_qmodel(
+    n_states: int = N_STATES, n_actions: int = N_ACTIONS, random: bool = False
+) -> QModel:
+    """A Q-table: a linear layer on one-hot states, no bias, no hidden layer; zeros at the
+    start, or standard normal entries with ``random``."""
+    shape = (n_states, n_actions)
+    draw = (lambda key: jax.random.normal(key, shape)) if random else (lambda key: jnp.zeros(shape))
+    init = lambda key: {"table": draw(key)}
     return QModel(init=init, apply=lambda params, obs, hyper=None: obs @ params["table"])
 
 
