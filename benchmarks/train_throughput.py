@@ -16,6 +16,11 @@
   programs on two threads measured slower than on five); and the opt-in faster code for small
   networks (``DCJAX_UNROLL_THRESHOLD=50``, which rounds differently), see ``_PARTS``.
 
+``--pipeline`` times the pipeline instead (``DIR/train_throughput_pipeline.json``): one F5
+budget cell and one F2 schedule end to end, with the split of their wall time between
+compilation, training steps, updates, in-program evaluation and host work
+(:mod:`benchmarks.pipeline`).
+
 Where the time goes, for one crosswalk run: the environment alone with random actions, and the
 cost of one gradient update (replay sampling and priority updates included) from the
 difference with a run making one update per vector step instead of four. Timings are medians
@@ -38,8 +43,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks import pipeline
 from benchmarks.env_throughput import jax_throughput
-from dcjax import devices, dqn, parallel, sweep
+from dcjax import devices, dqn, parallel, resume, sweep
 from dcjax.networks import mlp_qmodel
 from envs_jax import crosswalk as cw
 from envs_jax.fisheries import Fisheries, single_boat
@@ -224,8 +230,27 @@ def main(argv=None) -> None:
         help="omit the rows of other XLA settings (one device with one thread; a thread per "
         "run; the shorter unrolling)",
     )
+    parser.add_argument(
+        "--pipeline",
+        action="store_true",
+        help="time one F5 budget cell and one F2 schedule end to end instead (minutes)",
+    )
+    parser.add_argument(
+        "--pipeline-seeds", type=positive_int, default=None, help="F5's seeds (default: full's)"
+    )
     parser.add_argument("--part", choices=list(_PARTS), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.pipeline:
+        out = args.out / "train_throughput_pipeline.json"
+        payload = {
+            "rows": pipeline.rows(args.pipeline_seeds),
+            "machine": machine(),
+            "jax_devices": [str(d) for d in jax.devices()],
+            "code_version": resume.code_version(),
+        }
+        write_json(out, payload)
+        print(f"wrote {out}")
+        return
     n, chunk = args.num_envs, args.chunk
 
     for size in (n, args.wide_num_envs):  # the learner's own checks, before any compilation

@@ -278,6 +278,7 @@ class Trainer:
     # The pieces inside a chunk, for the wiring tests:
     loss: Any  # (flat params, flat target params, batch, weights (B,), hyper) -> (loss, td)
     update: Any  # (state, hparams, key, active) -> (state, (loss, mean |td|)): one step
+    evaluate: Any = None  # (key, flat params, hyper) -> the chunk's evaluation metrics
     # The training and evaluation environments with their parameters (``resume_record``).
     environment: tuple[str, str] = ("", "")
 
@@ -577,6 +578,7 @@ def make_train(
         unravel=unravel,
         loss=loss_fn,
         update=update,
+        evaluate=evaluate,
         environment=(f"{env.describe()} {env_params!r}", f"{eval_env.describe()} {eval_params!r}"),
     )
 
