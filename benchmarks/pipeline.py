@@ -11,8 +11,8 @@ and the split of the wall time into
   overlapped with the training before it: ``compile_ahead_s`` is that thread's time);
 * ``evaluation_s``: the in-program evaluations (every chunk ends in one), timed alone on the
   runs' states after their first chunk, times the chunks;
-* ``updates_s``: the gradient updates (replay sampling and priorities included), one update
-  timed alone the same way, times the updates the chunks made;
+* ``updates_s``: the gradient updates (replay sampling and priorities included), timed alone
+  the same way (a loop of updates, per update), times the updates the chunks made;
 * ``steps_s``: the rest of the chunks: acting, the environment, storing;
 * ``host_s``: everything outside the chunks: building trainers, picking and rescoring the
   kept snapshots on new episodes, saving, the results files.
@@ -66,35 +66,44 @@ def _time(fn, repeats: int = 3) -> float:
     return float(np.median(times))
 
 
-def _without_rows(state):
-    """The state minus the stored transitions, which an update only reads: a standalone
-    update that returned them would copy them."""
-    rows = state.buffer.rows
-    return state.replace(buffer=state.buffer.replace(rows=jnp.zeros((0,) + rows.shape[1:])))
+UPDATES_TIMED = 200  # updates in one standalone program: its dispatch then costs nothing
+
+
+def _rows_replaced(state, rows):
+    return state.replace(buffer=state.buffer.replace(rows=rows))
 
 
 def _side_timings(ex, state, hparams) -> tuple[float, float]:
     """Seconds of one in-program evaluation and of one gradient update, for every run of
     ``ex`` at once, executed as its chunks are (one vectorised program, or a program per run
-    run concurrently)."""
+    run concurrently). The update is timed as a loop of ``UPDATES_TIMED`` updates, with the
+    stored transitions (which an update only reads) outside the loop's carry, as the
+    learner does."""
     trainer = ex.trainer
 
     def evaluation(state, hp):
         return trainer.evaluate(state.key, state.params, hp.q)
 
-    def update(state, hp):
-        new, _ = trainer.update(state, hp, state.key, jnp.bool_(True))
-        return _without_rows(new)
+    def updates(state, hp):
+        rows = state.buffer.rows
+        empty = jnp.zeros((0,) + rows.shape[1:], rows.dtype)
+
+        def body(i, s):
+            key = jax.random.fold_in(s.key, i)
+            new, _ = trainer.update(_rows_replaced(s, rows), hp, key, jnp.bool_(True))
+            return _rows_replaced(new, empty)
+
+        return jax.lax.fori_loop(0, UPDATES_TIMED, body, _rows_replaced(state, empty))
 
     out = []
-    for fn in (evaluation, update):
+    for fn in (evaluation, updates):
         if ex.mode == "vmap":
             prog, _ = parallel.program(fn, ex.padded)
             out.append(_time(lambda prog=prog: prog(state, hparams)))
         else:
             single = jax.jit(fn)
             out.append(_time(lambda single=single: parallel._on_every_run(single, state, hparams)))
-    return out[0], out[1]
+    return out[0], out[1] / UPDATES_TIMED
 
 
 @contextlib.contextmanager

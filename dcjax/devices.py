@@ -19,7 +19,8 @@ def use_cpu_cores(
 ) -> int:
     """Make ``count`` CPU cores (default: all) separate JAX devices, so that sweeps spread
     their runs over them (measured on 2 cores: 5 crosswalk runs vmapped, 40.7k samples/s on one
-    device, 86.8k on two). Call it before JAX's first computation; returns the device count.
+    device, 86.8k on two). Call it before JAX's first computation (and after
+    :func:`dcjax.distributed.initialize`); returns this process's device count.
 
     ``threads``: the size of XLA's CPU thread pool, which all devices share (default: one
     thread per core). A training run is thousands of tiny operations in a row, and with two
@@ -109,16 +110,18 @@ def use_cpu_cores(
     except RuntimeError:  # JAX's backends already exist
         pass
     late = started and (threads is not None or unroll_threshold is not None)
-    if jax.default_backend() == "cpu" and (jax.device_count() != count or late):
+    # this process's devices (with several processes, jax.device_count() counts all)
+    local = jax.local_device_count()
+    if jax.default_backend() == "cpu" and (local != count or late):
         what = f"{count}" if threads is None else f"{count}, threads={threads}"
         if unroll_threshold is not None:
             what += f", unroll_threshold={unroll_threshold}"
         warnings.warn(
-            f"JAX already runs with {jax.device_count()} CPU device(s); use_cpu_cores({what}) "
+            f"JAX already runs with {local} CPU device(s); use_cpu_cores({what}) "
             "must come before the first JAX computation",
             stacklevel=2,
         )
-    return jax.device_count()
+    return local
 
 
 # XLA's CPU client sizes its thread pool from this variable (then NPROC, then the core count).

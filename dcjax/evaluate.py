@@ -3,8 +3,8 @@
 A policy is a pure function ``policy(key, obs, theta) -> action``; ``theta`` is whatever data
 the policy reads (network parameters, a table, an action index), passed at run time so one
 compiled evaluator serves many policies of one kind. The evaluator runs ``num_episodes``
-independent episodes under ``vmap`` (each a ``lax.scan`` over the episode limit, frozen after the
-episode ends) and reports the paper's score: the undiscounted episode return, averaged over
+independent episodes under ``vmap`` (each a loop that stops when the episode ends, at the latest
+at the episode limit) and reports the paper's score: the undiscounted episode return, averaged over
 agents when the reward is a vector (fisheries: ``sum_t mean_i r_i``).
 """
 
@@ -101,7 +101,13 @@ class EvalResult:
 
 
 def rollout(env: Environment, params, policy: Policy, max_steps: int) -> Callable:
-    """``episode(key, theta) -> (score, length, flags)``: one episode of at most ``max_steps``."""
+    """``episode(key, theta) -> (score, length, flags)``: one episode of at most ``max_steps``.
+
+    A ``while_loop`` that stops when the episode ends, rather than a scan over ``max_steps``:
+    vmapped over episodes it stops when the last one ends (the crosswalk's episodes time out
+    after 40 of the evaluation's 100 steps), and a finished episode's values are those a scan
+    would have frozen, so the results are the same to the bit.
+    """
 
     def episode(key, theta):
         key_reset, key_run = jax.random.split(key)
@@ -110,14 +116,18 @@ def rollout(env: Environment, params, policy: Policy, max_steps: int) -> Callabl
             lambda: env.step(key_run, state, policy(key_run, obs, theta), params)[-1]
         )
         flag_names = [k for k, v in info0.items() if v.dtype == jnp.bool_ and v.shape == ()]
+        keys = jax.random.split(key_run, max_steps)
 
-        def step(carry, key_t):
-            obs, state, alive, score, length, flags = carry
-            key_act, key_env = jax.random.split(key_t)
+        def step(carry):
+            t, obs, state, alive, score, length, flags = carry
+            key_act, key_env = jax.random.split(keys[t])
             action = policy(key_act, obs, theta)
             obs2, state2, reward, terminated, truncated, info = env.step(
                 key_env, state, action, params
             )
+            # The scan's arithmetic, masks included (``alive`` is true here, or the loop would
+            # have stopped): without them XLA fuses the score's sum differently, a last-bit
+            # difference in the fisheries' scores.
             score = score + jnp.where(alive, jnp.mean(reward), 0.0)
             length = length + alive.astype(jnp.int32)
             flags = {k: flags[k] | (alive & info[k]) for k in flag_names}
@@ -125,12 +135,15 @@ def rollout(env: Environment, params, policy: Policy, max_steps: int) -> Callabl
             state = jax.tree.map(keep, state2, state)
             obs = keep(obs2, obs)
             alive = alive & ~(terminated | truncated)
-            return (obs, state, alive, score, length, flags), None
+            return t + 1, obs, state, alive, score, length, flags
+
+        def running(carry):
+            t, _, _, alive, *_ = carry
+            return alive & (t < max_steps)
 
         flags0 = {k: jnp.bool_(False) for k in flag_names}
-        init = (obs, state, jnp.bool_(True), jnp.float32(0.0), jnp.int32(0), flags0)
-        keys = jax.random.split(key_run, max_steps)
-        (_, _, _, score, length, flags), _ = jax.lax.scan(step, init, keys)
+        init = (jnp.int32(0), obs, state, jnp.bool_(True), jnp.float32(0.0), jnp.int32(0), flags0)
+        *_, score, length, flags = jax.lax.while_loop(running, step, init)
         return score, length, flags
 
     return episode

@@ -4,8 +4,9 @@
 concurrently, so a run gives bit-identical results alone or in any sweep. ``mode="vmap"``
 vectorises the runs into one program whose leading "runs" axis is sharded over all devices
 with ``jax.sharding`` (padded to a multiple of the device count), so the same code spreads a
-sweep over several GPUs, or over the cores of a CPU made separate devices by
-:func:`dcjax.devices.use_cpu_cores`. :func:`compile_ahead` compiles a later sweep's programs
+sweep over several GPUs, over the cores of a CPU made separate devices by
+:func:`dcjax.devices.use_cpu_cores`, or over every device of several processes and hosts
+(:mod:`dcjax.distributed`). :func:`compile_ahead` compiles a later sweep's programs
 while the current one trains.
 """
 
@@ -18,6 +19,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec, SingleDeviceSharding
 
 from dcjax import memory
@@ -75,13 +77,21 @@ def _template(tree, num_runs: int):
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct((num_runs, *x.shape[1:]), x.dtype), tree)
 
 
+def _fetch(x) -> np.ndarray:
+    """An array on the host: from this process's devices, or gathered from every process's
+    (a collective: every process fetches the same arrays in the same order)."""
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return np.asarray(jax.device_get(x))
+
+
 def _on_host(combine, *xs):
     """``combine`` (a function of a list of NumPy arrays) of the arrays ``xs`` fetched to the
     host; PRNG key arrays go through their key data and come back as key arrays."""
     if jnp.issubdtype(xs[0].dtype, jax.dtypes.prng_key):
-        data = combine([np.asarray(jax.device_get(jax.random.key_data(x))) for x in xs])
+        data = combine([_fetch(jax.random.key_data(x)) for x in xs])
         return jax.random.wrap_key_data(data, impl=jax.random.key_impl(xs[0]))
-    return combine([np.asarray(jax.device_get(x)) for x in xs])
+    return combine([_fetch(x) for x in xs])
 
 
 def _gather(tree, num_runs: int, mesh: Mesh | None):
@@ -98,10 +108,26 @@ def _gather(tree, num_runs: int, mesh: Mesh | None):
 
 
 def place(tree, mesh: Mesh | None):
-    """Split a tree with a leading runs axis over ``mesh`` (from :func:`program`), if any."""
+    """Split a tree with a leading runs axis over ``mesh`` (from :func:`program`), if any.
+
+    With several processes (:mod:`dcjax.distributed`) every process holds the whole tree
+    and puts its own devices' rows on them."""
     if mesh is None:
         return tree
-    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec("runs")))
+    sharding = NamedSharding(mesh, PartitionSpec("runs"))
+    if jax.process_count() == 1:
+        return jax.device_put(tree, sharding)
+    return jax.tree.map(lambda x: _global(x, sharding), tree)
+
+
+def _global(x, sharding):
+    """One process's whole host copy of ``x`` as an array over every process's devices."""
+    if jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
+        impl = jax.random.key_impl(x)
+        data = _global(jax.random.key_data(x), sharding)
+        return jax.jit(lambda d: jax.random.wrap_key_data(d, impl=impl))(data)
+    host = np.asarray(jax.device_get(x) if isinstance(x, jax.Array) else x)
+    return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
 
 
 @functools.lru_cache(maxsize=64)
@@ -198,6 +224,11 @@ class Executor:
     def __init__(self, trainer: Trainer, num_runs: int, mode: str = "map"):
         if mode not in MODES:
             raise ValueError(f"invalid mode={mode!r}: one of {MODES}")
+        if mode == "map" and jax.process_count() > 1:
+            raise ValueError(
+                f"mode='map' runs on this process's devices only, and this is one of "
+                f"{jax.process_count()} processes: use mode='vmap' to split the runs over all"
+            )
         if not isinstance(num_runs, int) or num_runs < 1:
             raise ValueError(f"invalid num_runs={num_runs!r}: needs an int >= 1")
         self.trainer, self.num_runs, self.mode = trainer, num_runs, mode
@@ -230,7 +261,7 @@ class Executor:
         """One chunk of every run; the metrics on the host, (runs,) each."""
         if self.mode == "vmap":
             state, metrics = self._chunk(state, hparams)
-            return state, {k: np.asarray(v)[: self.num_runs] for k, v in metrics.items()}
+            return state, {k: _fetch(v)[: self.num_runs] for k, v in metrics.items()}
         outs = _on_every_run(self._chunk, state, hparams, compiled=self._chunk_ran)
         self._chunk_ran = True
         metrics = _host_stack([m for _, m in outs])

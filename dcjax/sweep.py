@@ -7,7 +7,8 @@ runs; :func:`run` drives the chunks of the training scan from Python, with the r
 :class:`dcjax.run_log.ChunkLog` after each chunk and checkpoints from which an interrupted
 sweep resumes to the same result as an uninterrupted one (:mod:`dcjax.resume` checks that a
 resume has the same settings). :func:`train` is the whole of every run as one jitted program.
-How the runs execute, on one device or over several: :mod:`dcjax.parallel`.
+How the runs execute, on one device or over several: :mod:`dcjax.parallel`; over several
+processes: :mod:`dcjax.distributed`.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dcjax import checkpoint, parallel, resume
+from dcjax import checkpoint, distributed, parallel, resume
 from dcjax.dqn import HParams, Trainer
 from dcjax.run_log import ChunkLog
 
@@ -207,9 +208,10 @@ def run(
     else:
         state = ex.init(keys, hparams)
     resumed = start
+    writer = distributed.is_writer()  # with several processes, process 0 writes the files
     log = ChunkLog(
-        settings, total, csv_path=csv_path, progress=progress, desc=desc, start=start,
-        history=history,
+        settings, total, csv_path=csv_path if writer else None, progress=progress and writer,
+        desc=desc, start=start, history=history,
     )  # fmt: skip
     end = total if stop_after is None else min(total, stop_after)
     last_save, save_s = _now(), 0.0
@@ -225,7 +227,9 @@ def run(
         if checkpoint_path is not None and due:
             t_save = _now()
             meta = {"chunk": c + 1, "metrics": log.as_lists(), "resume": record}
-            checkpoint.save(checkpoint_path, ex.gather(state), meta)
+            gathered = ex.gather(state)  # on every process: a collective
+            if writer:
+                checkpoint.save(checkpoint_path, gathered, meta)
             last_save = _now()
             save_s = last_save - t_save
     log.close()
