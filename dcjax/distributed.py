@@ -4,8 +4,9 @@ Every process runs the same program: the same command with the same arguments, e
 own ``process_id``. After :func:`initialize`, ``jax.devices()`` lists every process's devices,
 so a ``vmap`` sweep (:class:`dcjax.parallel.Executor`) splits its runs axis over all of them;
 each process feeds and executes its own devices' runs, and the results come back to every
-process, gathered. Files (results, checkpoints, logs) are written once, by process 0
-(:func:`is_writer`). On CPUs the processes exchange arrays through gloo.
+process, gathered; a ``map`` sweep runs whole on every process. Files (results, checkpoints,
+logs) are written once, by process 0 (:func:`is_writer`). On CPUs the processes exchange
+arrays through gloo.
 
 A command takes ``--coordinator HOST:PORT --num-processes N --process-id I``
 (:func:`add_arguments`), or the environment variables ``JAX_COORDINATOR_ADDRESS``,

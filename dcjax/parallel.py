@@ -208,7 +208,9 @@ class Executor:
     """How a sweep's runs execute; :func:`run`, :func:`train` and the benchmarks use it.
 
     * ``mode="map"``: every run is the single-run program, executed concurrently with the
-      others (one thread per run; on accelerators the runs take the devices in turn). A run's
+      others (one thread per run; on accelerators the runs take the devices in turn). With
+      several processes every process runs all of them on its own devices (the same results
+      everywhere, and no speed-up: the commands use it for the small single-entity sweeps). A run's
       result is bit-identical alone or in any sweep. Measured on 2 cores, five crosswalk DQN
       runs: see the README (this replaced a ``lax.map`` over the runs inside one program,
       which copied every run's 286 MB replay buffer in and out of the loop at every chunk).
@@ -224,11 +226,6 @@ class Executor:
     def __init__(self, trainer: Trainer, num_runs: int, mode: str = "map"):
         if mode not in MODES:
             raise ValueError(f"invalid mode={mode!r}: one of {MODES}")
-        if mode == "map" and jax.process_count() > 1:
-            raise ValueError(
-                f"mode='map' runs on this process's devices only, and this is one of "
-                f"{jax.process_count()} processes: use mode='vmap' to split the runs over all"
-            )
         if not isinstance(num_runs, int) or num_runs < 1:
             raise ValueError(f"invalid num_runs={num_runs!r}: needs an int >= 1")
         self.trainer, self.num_runs, self.mode = trainer, num_runs, mode

@@ -41,14 +41,18 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from dcjax import checkpoint, dqn, stats, sweep  # noqa: E402
+from dcjax import checkpoint, distributed, dqn, stats, sweep  # noqa: E402
 from dcjax.networks import zero_params  # noqa: E402
 from envs_jax.fisheries import Fisheries, multi_boat  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
-from experiments import fisheries_f1  # noqa: E402
+from experiments import (
+    fisheries_f1,  # noqa: E402
+    plotting,  # noqa: E402
+)
 from experiments.common import (
     command,
     holds_out,
+    join_processes,
     machine,
     non_negative_int,
     out_dir,
@@ -526,7 +530,8 @@ def write_md(payload: dict, path: Path) -> None:
             f"Wall time of the invocation that finished it: {payload['wall_time_s'] / 60:.1f} "
             "min (a resumed run's earlier invocations are not counted).",
         ]
-    path.write_text("\n".join(lines) + "\n")
+    if distributed.is_writer():
+        path.write_text("\n".join(lines) + "\n")
 
 
 def plot(payload: dict, path: Path) -> None:
@@ -577,8 +582,7 @@ def plot(payload: dict, path: Path) -> None:
     seeds = payload["settings"]["preset"]["seeds"]
     fig.suptitle(f"Ablation: 95% intervals over {seeds} seeds (orange: excludes zero)", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    plotting.save(fig, path, dpi=120)
 
 
 @command
@@ -598,6 +602,7 @@ def main(argv=None) -> None:
         default=BASE_SEED,
         help=f"shifts every seed (default {BASE_SEED}, clear of reproduce's default 0)",
     )
+    distributed.add_arguments(parser)
     args = parser.parse_args(argv)
     preset = args.preset or ("quick" if args.quick else "full")
     payload = run(args.out, preset, args.seeds, args.base_seed)
@@ -606,5 +611,6 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
+    join_processes()  # several processes: before JAX starts
     use_all_cores()
     main()

@@ -36,13 +36,15 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from dcjax import checkpoint, parallel, stats, sweep  # noqa: E402
+from dcjax import checkpoint, distributed, parallel, stats, sweep  # noqa: E402
 from dcjax.networks import zero_params  # noqa: E402
 from envs_jax import crosswalk as cw  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
+from experiments import plotting  # noqa: E402
 from experiments.common import (
     command,
     holds_out,
+    join_processes,
     machine,
     mean_stderr,
     out_dir,
@@ -460,8 +462,7 @@ def plot(payload: dict, path: Path) -> None:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    plotting.save(fig, path, dpi=120)
 
 
 @command
@@ -475,6 +476,7 @@ def main(argv=None) -> None:
     parser.add_argument("--quick", action="store_true", help="the quick preset (minutes)")
     parser.add_argument("--select", choices=SELECTIONS, default="best", help=SELECT_HELP)
     parser.add_argument("--env", choices=sorted(cw.ENVS), default=cw.DEFAULT_ENV, help=cw.ENV_HELP)
+    distributed.add_arguments(parser)
     args = parser.parse_args(argv)
     payload = run(args.out, "quick" if args.quick else "full", args.select, args.env)
     budgets = payload["settings"]["preset"]["budgets"]
@@ -488,5 +490,6 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
+    join_processes()  # several processes: before JAX starts
     use_all_cores()
     main()

@@ -17,7 +17,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from dcjax import checkpoint, devices, memory
+from dcjax import checkpoint, devices, distributed, memory
 from experiments.training import DIVERGED
 
 
@@ -66,8 +66,12 @@ def exclusive(out: Path):
     :class:`FolderInUse` naming the first, instead of racing it for the same files. The lock
     (``flock`` on ``out/.dcjax.lock``) goes with the process, also when it is killed, so a
     resumed run finds the folder free. Re-entrant within a process (``reproduce`` holds the
-    folder, then each figure's run). Where the file system has no locks, nothing is held."""
+    folder, then each figure's run). Where the file system has no locks, nothing is held;
+    with several processes (:mod:`dcjax.distributed`), process 0 holds it for all."""
     out = Path(out)
+    if not distributed.is_writer():
+        yield
+        return
     created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     key = out.resolve()
@@ -218,6 +222,17 @@ def mean_stderr(values) -> dict:
         "mean": float(v.mean()) if len(v) else None,
         "stderr": float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0,
     }
+
+
+def join_processes(argv: list[str] | None = None) -> bool:
+    """A command's first step: with ``--coordinator`` / ``--num-processes`` / ``--process-id``
+    (or ``--distributed``, or JAX's environment variables), join the other processes of a
+    multi-process run (:func:`dcjax.distributed.initialize`), before JAX starts. The command's
+    own parser accepts the same options (:func:`dcjax.distributed.add_arguments`)."""
+    parser = argparse.ArgumentParser(add_help=False)
+    distributed.add_arguments(parser)
+    args, _ = parser.parse_known_args(sys.argv[1:] if argv is None else argv)
+    return distributed.from_arguments(args, parser)
 
 
 def use_all_cores() -> int:

@@ -32,19 +32,20 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import matplotlib.pyplot as plt
 import numpy as np
 from tqdm import tqdm
 
-from dcjax import dqn, sweep
+from dcjax import distributed, dqn, sweep
 from dcjax.evaluate import EvalResult, fixed_policy, make_evaluator, record_episode, switch_policy
 from dcjax.networks import mlp_qmodel
 from envs_jax import crosswalk as cw
 from envs_jax import render
 from envs_jax.wrappers import KMarkov
+from experiments import plotting  # noqa: E402
 from experiments.common import (
     command,
     holds_out,
+    join_processes,
     machine,
     mean_stderr,
     out_dir,
@@ -403,9 +404,9 @@ def render_episode(
     out.mkdir(parents=True, exist_ok=True)
     stem = out / f"episode_{label}_{env_name}_{config}_{seed}"
     fig = render.episode_strip(episode, params, frames=6, title=title)
-    fig.savefig(stem.with_suffix(".png"), dpi=110)
-    plt.close(fig)
-    render.episode_gif(episode, params, stem.with_suffix(".gif"), title=title)
+    plotting.save(fig, stem.with_suffix(".png"), dpi=110)
+    if distributed.is_writer():
+        render.episode_gif(episode, params, stem.with_suffix(".gif"), title=title)
     outcome = next((f for f in ("crash", "success", "timeout") if episode.infos[f][-1]), None)
     return {
         "png": str(stem.with_suffix(".png")),
@@ -470,6 +471,7 @@ def main(argv=None) -> None:
         "last one",
     )
     p.add_argument("--out", type=out_dir, required=True)
+    distributed.add_arguments(parser)
     args = parser.parse_args(argv)
 
     if args.command == "single":
@@ -527,5 +529,6 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
+    join_processes()  # several processes: before JAX starts
     use_all_cores()
     main()

@@ -42,14 +42,16 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from dcjax import checkpoint, dqn, parallel, sweep  # noqa: E402
+from dcjax import checkpoint, distributed, dqn, parallel, sweep  # noqa: E402
 from dcjax.evaluate import make_evaluator  # noqa: E402
 from dcjax.networks import zero_params  # noqa: E402
 from envs_jax import crosswalk as cw  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
+from experiments import plotting  # noqa: E402
 from experiments.common import (
     command,
     holds_out,
+    join_processes,
     machine,
     out_dir,
     positive_int,
@@ -574,8 +576,7 @@ def plot(payload: dict, path: Path) -> None:
         fontsize=10,
     )
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    plotting.save(fig, path, dpi=120)
 
 
 def print_summary(payload: dict) -> None:
@@ -603,6 +604,7 @@ def main(argv=None) -> None:
     parser.add_argument("--configs", type=positive_int, default=None, help="sampled schedules")
     parser.add_argument("--select", choices=SELECTIONS, default="best", help=SELECT_HELP)
     parser.add_argument("--env", choices=sorted(cw.ENVS), default=cw.DEFAULT_ENV, help=cw.ENV_HELP)
+    distributed.add_arguments(parser)
     args = parser.parse_args(argv)
     payload = run(args.out, "quick" if args.quick else "full", args.configs, args.select, args.env)
     print_summary(payload)
@@ -610,5 +612,6 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
+    join_processes()  # several processes: before JAX starts
     use_all_cores()
     main()

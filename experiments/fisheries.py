@@ -36,13 +36,14 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from dcjax import dqn, planning, sweep
+from dcjax import distributed, dqn, planning, sweep
 from dcjax.evaluate import fixed_or_random_policy, make_evaluator
 from dcjax.networks import mlp_qmodel
 from envs_jax.fisheries import Fisheries, multi_boat, single_boat
 from experiments.common import (
     command,
     holds_out,
+    join_processes,
     machine,
     mean_stderr,
     out_dir,
@@ -356,6 +357,7 @@ def main(argv=None) -> None:
     r.add_argument("--lambdas", type=float, nargs="+", default=None)
     r.add_argument("--select", choices=SELECTIONS, default="best", help=SELECT_HELP)
     r.add_argument("--out", type=out_dir, required=True)
+    distributed.add_arguments(parser)
     args = parser.parse_args(argv)
     if args.command == "regularization":
         from experiments.fisheries_f1 import LAMBDAS, select_regularization
@@ -428,5 +430,6 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
+    join_processes()  # several processes: before JAX starts
     use_all_cores()
     main()

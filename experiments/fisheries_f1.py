@@ -46,6 +46,7 @@ from dcjax.evaluate import fixed_or_random_policy, make_evaluator, switch_policy
 from dcjax.networks import per_agent_qmodel, zero_params  # noqa: E402
 from envs_jax.fisheries import Fisheries, multi_boat, single_boat  # noqa: E402
 from envs_jax.wrappers import GlobalReward, TruncationAsTermination  # noqa: E402
+from experiments import plotting  # noqa: E402
 from experiments.common import (
     holds_out,
     machine,
@@ -774,5 +775,4 @@ def plot(payload: dict, path: Path) -> None:
     ax.legend(fontsize=8, loc="upper left")
     ax.set_ylim(0, max(15.5, max(means) + 1.5))
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    plotting.save(fig, path, dpi=120)

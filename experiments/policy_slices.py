@@ -25,11 +25,14 @@ import numpy as np  # noqa: E402
 from matplotlib.colors import ListedColormap  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
+from dcjax import distributed  # noqa: E402
 from envs_jax import crosswalk as cw  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
+from experiments import plotting  # noqa: E402
 from experiments.common import (
     command,
     holds_out,
+    join_processes,
     out_dir,
     read_json,  # noqa: E402
     use_all_cores,
@@ -147,8 +150,7 @@ def plot(payload: dict, path: Path) -> None:
         fontsize=10,
     )
     fig.tight_layout(rect=(0, 0.08, 1, 1))
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    plotting.save(fig, path, dpi=120)
 
 
 @command
@@ -159,6 +161,7 @@ def main(argv=None) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--out", type=out_dir, required=True, help="the folder of pareto.json")
+    distributed.add_arguments(parser)
     args = parser.parse_args(argv)
     try:
         run(args.out)
@@ -168,5 +171,6 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
+    join_processes()  # several processes: before JAX starts
     use_all_cores()
     main()

@@ -27,7 +27,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from dcjax import stats
+from dcjax import distributed, stats
 from envs_jax import crosswalk as cw
 from experiments import (
     ablation,
@@ -42,6 +42,7 @@ from experiments import crosswalk_methods as cm
 from experiments.common import (
     command,
     holds_out,
+    join_processes,
     machine,
     non_negative_int,
     out_dir,
@@ -157,9 +158,10 @@ def run(
     write_json(out / "claims.json", {"settings": settings, "claims": all_claims(out)})
     report = out / "report.md"
     text = render_report(out, log)
-    tmp = report.with_suffix(".md.tmp")
-    tmp.write_text(text)
-    tmp.replace(report)
+    if distributed.is_writer():
+        tmp = report.with_suffix(".md.tmp")
+        tmp.write_text(text)
+        tmp.replace(report)
     return report
 
 
@@ -829,6 +831,7 @@ def main(argv=None) -> None:
         "--no-compile-cache", action="store_true", help="do not keep compiled programs"
     )
     parser.add_argument("--env", choices=sorted(cw.ENVS), default=cw.DEFAULT_ENV, help=cw.ENV_HELP)
+    distributed.add_arguments(parser)
     args = parser.parse_args(argv)
     preset = args.preset or ("quick" if args.quick else "full")
     t0 = time.perf_counter()
@@ -848,5 +851,6 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
+    join_processes()  # several processes: before JAX starts
     use_all_cores()
     main()

@@ -19,7 +19,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from dcjax import stats
+from dcjax import distributed, stats
 from experiments import ablation
 from experiments import crosswalk_methods as cm
 from experiments.common import read_json, shifted_seeds, write_json
@@ -120,7 +120,8 @@ def write_md(result: dict, path: Path) -> None:
         "corrections.",
     ]
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines) + "\n")
+    if distributed.is_writer():
+        path.write_text("\n".join(lines) + "\n")
 
 
 def main(argv=None) -> None:

@@ -10,7 +10,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from dcjax import checkpoint, sweep
+from dcjax import checkpoint, distributed, sweep
 from dcjax.dqn import HParams, Trainer
 from dcjax.evaluate import make_evaluator
 
@@ -106,7 +106,8 @@ def discard_state(out: Path, name: str) -> None:
     """Remove sweep ``name``'s training state (:func:`run_sweep`), once its results are
     written: the saved policies are much smaller (a crosswalk DQN run's state holds a 286 MB
     replay buffer)."""
-    state_path(out, name).unlink(missing_ok=True)
+    if distributed.is_writer():
+        state_path(out, name).unlink(missing_ok=True)
 
 
 def save_policies(

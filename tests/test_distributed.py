@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -101,3 +102,25 @@ def test_one_process_is_not_a_multi_process_run(monkeypatch):
         monkeypatch.delenv(name, raising=False)
     assert distributed.initialize() is False
     assert distributed.is_writer()
+
+
+def test_only_process_zero_writes_results_figures_and_checkpoints(tmp_path, monkeypatch):
+    """Every other process runs the same code, and its files go nowhere (in-process: the
+    process index patched)."""
+    import matplotlib.pyplot as plt
+
+    from dcjax import checkpoint
+    from experiments import plotting
+    from experiments.common import exclusive, write_json
+
+    for index, folder in ((1, tmp_path / "other"), (0, tmp_path / "first")):
+        monkeypatch.setattr(jax, "process_index", lambda index=index: index)
+        folder.mkdir()
+        with exclusive(folder):
+            write_json(folder / "results.json", {"a": 1})
+            checkpoint.save(folder / "state.npz", {"x": np.arange(3)})
+            fig = plt.figure()
+            plotting.save(fig, folder / "figure.png")
+    assert list((tmp_path / "other").iterdir()) == []
+    names = sorted(p.name for p in (tmp_path / "first").iterdir())
+    assert names == [".dcjax.lock", "figure.png", "results.json", "state.npz"]
