@@ -84,9 +84,16 @@ def atomic_file(path: Path | str, mode: str = "wb"):
         raise
 
 
-def save(path: Path | str, tree: Any, config: dict | None = None) -> Path:
-    """Write ``tree`` (any pytree of arrays, PRNG keys included) and ``config`` to ``path``."""
+def save(path: Path | str, tree: Any, config: dict | None = None, sync: bool = True) -> Path:
+    """Write ``tree`` (any pytree of arrays, PRNG keys included) and ``config`` to ``path``.
+
+    With several processes (:mod:`dcjax.distributed`) process 0 writes it, and unless
+    ``sync`` is False every process waits until it is written (each must then call this)."""
     path = Path(path)
+    if not distributed.is_writer():
+        if sync:
+            distributed.barrier(f"checkpoint {path}")
+        return path
     leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
     arrays, record = {}, []
     for i, (p, leaf) in enumerate(leaves):
@@ -98,6 +105,8 @@ def save(path: Path | str, tree: Any, config: dict | None = None) -> Path:
     arrays[_META] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
     with atomic_file(path) as f:
         np.savez(f, **arrays)
+    if sync:
+        distributed.barrier(f"checkpoint {path}")
     return path
 
 

@@ -96,6 +96,15 @@ def multi_process() -> bool:
     return jax.process_count() > 1
 
 
+def barrier(name: str) -> None:
+    """With several processes, wait until every process gets here (after process 0 writes a
+    file that the others read next: a later stage's input, say); else nothing."""
+    if multi_process():
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The command-line options of :func:`initialize`."""
     group = parser.add_argument_group(

@@ -227,9 +227,8 @@ def run(
         if checkpoint_path is not None and due:
             t_save = _now()
             meta = {"chunk": c + 1, "metrics": log.as_lists(), "resume": record}
-            gathered = ex.gather(state)  # on every process: a collective
-            if writer:
-                checkpoint.save(checkpoint_path, gathered, meta)
+            # on every process (a collective); only process 0 writes, and nobody waits for it
+            checkpoint.save(checkpoint_path, ex.gather(state), meta, sync=False)
             last_save = _now()
             save_s = last_save - t_save
     log.close()

@@ -606,7 +606,8 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     preset = args.preset or ("quick" if args.quick else "full")
     payload = run(args.out, preset, args.seeds, args.base_seed)
-    print((args.out / "ablation.md").read_text())
+    if distributed.is_writer():
+        print((args.out / "ablation.md").read_text())
     print(f"wrote {args.out / 'ablation.json'} ({payload['wall_time_s'] / 60:.1f} min)")
 
 

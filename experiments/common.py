@@ -22,10 +22,12 @@ from experiments.training import DIVERGED
 
 
 def write_json(path: Path, payload: dict) -> None:
-    """Write ``payload`` atomically: a reader never sees a half-written results file."""
+    """Write ``payload`` atomically: a reader never sees a half-written results file (with
+    several processes: process 0 writes it, and every process waits until it is written)."""
     with checkpoint.atomic_file(path, "w") as f:
         json.dump(payload, f, indent=2, sort_keys=False)
         f.write("\n")
+    distributed.barrier(f"results {path}")  # several processes: the others read it next
 
 
 class BadResults(ValueError):

@@ -136,7 +136,8 @@ def main(argv=None) -> None:
     result = compare(args.full, args.ablation)
     write_md(result, args.out)
     write_json(args.out.with_suffix(".json"), result)
-    print(args.out.read_text())
+    if distributed.is_writer():
+        print(args.out.read_text())
 
 
 if __name__ == "__main__":
