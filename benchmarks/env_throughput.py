@@ -24,7 +24,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from dcjax.evaluate import action_shape
-from envs_jax import crosswalk, fisheries, sampling
+from envs_jax import crosswalk, fisheries, random_draws
 from envs_jax.core import Environment
 from experiments.common import machine, out_dir, positive_int, use_all_cores, write_json
 
@@ -46,7 +46,7 @@ def jax_throughput(env: Environment, params, num_envs: int, steps: int, repeats:
 
         def body(state, key_t):
             key_a, key_s = jax.random.split(key_t)
-            action = sampling.uniform_int(key_a, shape, space.n)
+            action = random_draws.uniform_int(key_a, shape, space.n)
             obs, state, reward, *_ = step(jax.random.split(key_s, local), state, action, params)
             # The observation is part of the step: summed, so XLA cannot drop its computation.
             return state, reward.sum() + obs.sum()

@@ -18,20 +18,17 @@ def use_cpu_cores(
     unroll_threshold: int | None = None,
 ) -> int:
     """Make ``count`` CPU cores (default: all) separate JAX devices, so that sweeps spread
-    their runs over them (measured on 2 cores: 5 crosswalk runs vmapped, 40.7k samples/s on one
-    device, 86.8k on two). Call it before JAX's first computation (and after
-    :func:`dcjax.distributed.initialize`); returns this process's device count.
+    their runs over them. Call it before JAX's first computation (and after
+    :func:`dcjax.distributed.initialize`); returns this process's device count. The numbers
+    behind every setting: ``docs/performance.md`` ("The device settings").
 
     ``threads``: the size of XLA's CPU thread pool, which all devices share (default: one
     thread per core). A training run is thousands of tiny operations in a row, and with two
-    threads XLA hands them back and forth between the cores: one device with one thread ran
-    one crosswalk DQN run 1.5x faster on the 2-core machine (54.1k samples/s against 35.5k), while
-    two devices need two threads (with one, they take turns). A ``map`` sweep of R runs shares
-    the pool among R programs: one thread per run measured fastest (five crosswalk runs, 90.2k
-    samples/s against 71.8k with two threads and 68.6k with eight). XLA splits large reductions by
-    thread count, so results differ in the last bits between thread settings (as ``vmap``
-    results do between one run per device and several); a given setting always gives the
-    same results.
+    threads XLA hands them back and forth between the cores: one device with one thread runs
+    one run fastest, while two devices need two threads (with one, they take turns); a ``map``
+    sweep runs fastest with one thread per run. XLA splits large reductions by thread count,
+    so results differ in the last bits between thread settings (as ``vmap`` results do between
+    one run per device and several); a given setting always gives the same results.
 
     It also makes JAX unroll its random-bit generator on the CPU (:func:`unroll_threefry_on_cpu`:
     the same bits, faster).
@@ -39,41 +36,29 @@ def use_cpu_cores(
     ``tree_reductions``: keep XLA's rewrite of every reduction over more than 32 elements into
     a tree of partial sums (reduce-window, then reduce). The rewrite buys accuracy on long sums,
     which this code does not have (at most a few thousand float32 terms), and XLA runs
-    reduce-windows slowly on a CPU: without it a whole crosswalk DQN run is 8-13% faster on the
-    2-core machine (benchmarks/). Also a rounding difference, so also a setting to keep fixed.
+    reduce-windows slowly on a CPU. Also a rounding difference, so also a setting to keep fixed.
 
     ``nan_min_max``: keep XLA's NaN-propagating minimum and maximum. By default they are its
     plain machine min / max (``--xla_cpu_enable_fast_min_max``), which XLA's CPU code emits
     with one compare and blend per element fewer: identical results wherever no NaN occurs
-    (tested), 4% faster for a crosswalk DQN run (benchmarks/). A NaN reaching a ReLU may then
-    come out as 0, so the learner reports non-finite parameters itself (``params_finite``, a
-    warning from :func:`run`). An ``XLA_FLAGS`` setting of the flag is kept as it is.
+    (tested). A NaN reaching a ReLU may then come out as 0, so the learner reports non-finite
+    parameters itself (``params_finite``, a warning from :func:`run`). An ``XLA_FLAGS`` setting
+    of the flag is kept as it is.
 
     ``ynn_reductions``: keep XLA's YNNPACK fusions of reductions. By default only matrix
     products go to YNNPACK (``--xla_cpu_experimental_ynn_fusion_type=``
-    ``LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT``) and XLA emits the reductions itself: YNNPACK's took
-    10 ns per element for a (2048, 10) reward sum. Measured on the 2-core machine (one thread,
-    interleaved): the 10-boat fisheries step 4% faster (identical samples), one crosswalk DQN
-    run 1.007x (identical parameters), five vmapped 1.027x (the last bits of some sums differ).
-    An ``XLA_FLAGS`` setting of the flag is kept as it is.
+    ``LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT``) and XLA emits the reductions itself, faster for the
+    small sums of these programs. An ``XLA_FLAGS`` setting of the flag is kept as it is.
 
     ``unroll_threshold``: LLVM's size limit for unrolling short loops completely (None: its
     default, 300). XLA emits an elementwise operation on an array of shape (rows, k) as a loop
     over rows around a loop over the k columns; LLVM unrolls that inner loop completely for k
     from about 10 to 32 and then leaves it as scalar code, where the loop it would otherwise
     vectorise runs several times faster. A network of width 32 or 16 on a batch of 32 is made
-    of such arrays (a bias and ReLU on (32, 32): 700 ns, 95 ns at 50). Measured at 50 on the
-    2-core machine's AVX-512 CPU: one crosswalk DQN run 1.11x (55.1k to 61.6k samples/s, one
-    thread), five vmapped on two devices 1.12x, one single-boat fisheries run 1.14x (one
-    thread); on an AVX2 EPYC (family 25 model 1) no gain (0.99x and 1.03x); on an AVX-512
-    EPYC (family 26 model 2) within the day's noise (five vmapped: 1.01x); both
-    environments' steps unchanged (their samples identical). Not the default: some sums round
-    differently, so runs take other trajectories than the default's on the same CPU (five
-    single-pedestrian crosswalk seeds of 500k samples, on 2026-12-15's CPU: one ended on a
-    policy that waits, success 81% against 99.6%; over ten seeds 70% against 82%; the README's
-    Training section has how fragile that result is on any setting). Ignored when an accelerator
-    plugin is installed (the option would reach its compiler too) or where ``XLA_FLAGS`` sets
-    ``-unroll-threshold`` already.
+    of such arrays. Faster on some CPUs and not on others, and not the default: some sums
+    round differently, so runs take other trajectories than the default's on the same CPU.
+    Ignored when an accelerator plugin is installed (the option would reach its compiler too)
+    or where ``XLA_FLAGS`` sets ``-unroll-threshold`` already.
 
     Only for the CPU backend: with accelerators, or when JAX is already running with another
     count, it changes nothing (a warning says so).

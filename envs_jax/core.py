@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs_jax import sampling
+from envs_jax import random_draws, xla_cpu
 
 Params = TypeVar("Params")
 State = TypeVar("State")
@@ -40,7 +40,7 @@ class Discrete:
     n: int
 
     def sample(self, key: jax.Array) -> jax.Array:
-        return sampling.uniform_int(key, (), self.n)
+        return random_draws.uniform_int(key, (), self.n)
 
     def contains(self, x) -> bool:
         x = np.asarray(x)
@@ -55,7 +55,7 @@ class MultiDiscrete:
     n: int
 
     def sample(self, key: jax.Array) -> jax.Array:
-        return sampling.uniform_int(key, (self.num_agents,), self.n)
+        return random_draws.uniform_int(key, (self.num_agents,), self.n)
 
     def contains(self, x) -> bool:
         x = np.asarray(x)
@@ -154,10 +154,10 @@ class Environment(Generic[State, Params]):
 
         Returns the reset observation and state for finished episodes; the transition's own
         next observation is ``info["final_obs"]``. The key is stored before use
-        (``sampling.materialise_key``, the same key): under vmap, XLA would otherwise fuse the
+        (``xla_cpu.materialise_key``, the same key): under vmap, XLA would otherwise fuse the
         caller's ``split(key, n)`` into every random draw of the step and run it again there.
         """
-        key_step, key_reset = jax.random.split(sampling.materialise_key(key))
+        key_step, key_reset = jax.random.split(xla_cpu.materialise_key(key))
         obs, next_state, reward, terminated, truncated, info = self.step(
             key_step, state, action, params
         )

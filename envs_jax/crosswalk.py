@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs_jax import sampling
+from envs_jax import random_draws
 from envs_jax.core import Box, Discrete, Environment, check, is_concrete
 
 ACCELERATIONS = (-4.0, -2.0, 0.0, 2.0)  # m/s^2, action indices 0..3
@@ -292,7 +292,7 @@ class Crosswalk(Environment[CrosswalkState, CrosswalkParams]):
 
     def reset(self, key: jax.Array, params: CrosswalkParams):
         n = params.max_peds
-        u = sampling.uniform(key, (2 + 6 * n,))
+        u = random_draws.uniform(key, (2 + 6 * n,))
         u_ego, u_none = u[0], u[1]
         u_birth, u_x, u_y, u_v = u[2:].reshape(6, n)[:4]
         u_obs = u[2 + 4 * n :]
@@ -318,7 +318,7 @@ class Crosswalk(Environment[CrosswalkState, CrosswalkParams]):
 
     def step(self, key, state: CrosswalkState, action, params: CrosswalkParams):
         n, substeps = params.max_peds, params.substeps
-        u = sampling.uniform(key, ((substeps + 2) * n + 3 * params.appearances,))
+        u = random_draws.uniform(key, ((substeps + 2) * n + 3 * params.appearances,))
         u_speed = u[: substeps * n].reshape(substeps, n)
         u_obs = u[substeps * n : (substeps + 2) * n]
         accel = jnp.asarray(params.accelerations, jnp.float32)[action]
@@ -371,7 +371,7 @@ class Crosswalk(Environment[CrosswalkState, CrosswalkParams]):
     def observe(self, u_obs: jax.Array, state: CrosswalkState, params: CrosswalkParams):
         """The normalised observation from the state and 2n uniforms for the sensor noise."""
         n = params.max_peds
-        z_y, z_v = sampling.box_muller(u_obs[:n], u_obs[n:])
+        z_y, z_v = random_draws.box_muller(u_obs[:n], u_obs[n:])
         seen = visible(state, params)
         y = jnp.where(seen, state.ped_y + params.pos_noise * z_y, ABSENT_Y)
         v = jnp.where(seen, state.ped_v + params.vel_noise * z_v, ABSENT_V)

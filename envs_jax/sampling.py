@@ -20,7 +20,7 @@ What this module does instead, keeping the distribution exact:
   environment in user code.
   XLA's CPU compiler recomputes a fused elementwise value in each of its consumers, so the
   code keeps one consumer per expensive value (a -1 sentinel rather than a value and a flag)
-  and stores keys once (``materialise``); see ``_rejection_driver``.
+  and stores keys once (:func:`envs_jax.xla_cpu.materialise`); see ``_rejection_driver``.
 * **Randomness.** The uniforms of attempt ``j`` of lane ``r`` are a counter-based hash of
   (two words drawn from the caller's JAX key, r, j): the same key gives the same sample whether
   called alone, vmapped or inside a larger batch. The hash is Wellons' ``triple32`` applied
@@ -41,8 +41,9 @@ from jax import core
 from jax.extend.core import Primitive
 from jax.interpreters import batching, mlir
 
+from envs_jax.random_draws import GOLDEN, cos_sin_turns, counter_uniform, lane_seeds, triple32
+
 _U32 = jnp.uint32
-_GOLDEN = np.uint32(0x9E3779B9)
 _INVERSION_TERMS = 48  # mean < 10: P(X >= 48) < 1e-17, far below float32 resolution
 _SMALL_MEAN = 10.0
 _FULL_WIDTH_ATTEMPTS = 3  # unrolled in the smallest slow-path buffer (measured 2.5% faster than 4)
@@ -50,34 +51,6 @@ _MIN_BUFFER = 64
 _BUFFER_FRACTION = 0.25
 _SPARSE_BUFFER_FRACTION = 1 / 32
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
-_HIGHEST = jax.lax.Precision.HIGHEST
-
-
-# --------------------------------------------------------------------------------------------
-# Counter-based uniforms
-
-
-def _triple32(x: jax.Array) -> jax.Array:
-    x = x ^ (x >> 17)
-    x = x * _U32(0xED5AD4BB)
-    x = x ^ (x >> 11)
-    x = x * _U32(0xAC4C1B51)
-    x = x ^ (x >> 15)
-    x = x * _U32(0x31848BAB)
-    return x ^ (x >> 14)
-
-
-def _lane_seeds(words: jax.Array, lane: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Two 32-bit seeds per lane from the caller's two key words and the lane's index."""
-    lane = lane.astype(_U32)
-    return _triple32(words[..., 0] ^ _triple32(lane)), _triple32(words[..., 1] + lane * _GOLDEN)
-
-
-def _uniform(seed0: jax.Array, seed1: jax.Array, counter) -> jax.Array:
-    """Uniform on the open interval (0, 1), 24 bits, from a lane seed and a counter."""
-    c = jnp.asarray(counter).astype(_U32)
-    bits = _triple32(seed0 ^ _triple32(seed1 + c * _U32(0x85EBCA6B)))
-    return ((bits >> 8).astype(jnp.float32) + 0.5) * jnp.float32(2.0**-24)
 
 
 # --------------------------------------------------------------------------------------------
@@ -225,14 +198,16 @@ def _rejection_driver(
     lanes = seed0.shape[0]
     consts = make_consts(**inputs)
     small, zero = consts["small"], consts["zero"]
-    value, squeezed = propose(consts, _uniform(seed0, seed1, 0), _uniform(seed0, seed1, 1))
+    value, squeezed = propose(
+        consts, counter_uniform(seed0, seed1, 0), counter_uniform(seed0, seed1, 1)
+    )
     # -1: not settled yet (accepted samples are >= 0)
     value = jnp.where(zero, 0.0, jnp.where(squeezed & ~small, value, -1.0))
     size = _buffer_size(lanes)
 
     def attempt(sub, s0, s1, k_sub, j):
         """Attempt ``j`` (squeeze, else full test) on the unsettled lanes (< 0) of a buffer."""
-        u, v = _uniform(s0, s1, 2 * j), _uniform(s0, s1, 2 * j + 1)
+        u, v = counter_uniform(s0, s1, 2 * j), counter_uniform(s0, s1, 2 * j + 1)
         k, squeezed = propose(sub, u, v)
         ok = squeezed | accept(sub, k, u, v)
         return jnp.where((k_sub < 0) & ok, k, k_sub)
@@ -255,10 +230,10 @@ def _rejection_driver(
         inner = _buffer_size(lanes_here)
         if inner == lanes_here:
             return attempts(sub, s0, s1, k_sub, first)
-        u, v = _uniform(s0, s1, 2 * first), _uniform(s0, s1, 2 * first + 1)
+        u, v = counter_uniform(s0, s1, 2 * first), counter_uniform(s0, s1, 2 * first + 1)
         k, _ = propose(sub, u, v)
         accepted = accept(sub, k, u, v)
-        u, v = _uniform(s0, s1, 2 * first + 2), _uniform(s0, s1, 2 * first + 3)
+        u, v = counter_uniform(s0, s1, 2 * first + 2), counter_uniform(s0, s1, 2 * first + 3)
         k_next, squeezed = propose(sub, u, v)
         later = jnp.where(squeezed, k_next, -2.0)
         k_sub = jnp.where(k_sub < 0, jnp.where(accepted, k, later), k_sub)
@@ -280,7 +255,7 @@ def _rejection_driver(
         k_sub = resolve(sub, s0, s1, jnp.where(small | ~valid, 0.0, -1.0), 0)
         return jax.lax.cond(
             jnp.any(small),
-            lambda k: jnp.where(small, invert(sub, _uniform(s0, s1, 0)), k),
+            lambda k: jnp.where(small, invert(sub, counter_uniform(s0, s1, 0)), k),
             lambda k: k,
             k_sub,
         )
@@ -431,7 +406,7 @@ def _flat_call(flat_fn, words, *arrays):
     per_call = int(np.prod(shape[1:], dtype=np.int64))
     lane = jnp.tile(jnp.arange(per_call, dtype=jnp.uint32), shape[0])
     w = jnp.repeat(words, per_call, axis=0)
-    seed0, seed1 = _lane_seeds(w, lane)
+    seed0, seed1 = lane_seeds(w, lane)
     out = flat_fn(seed0, seed1, *(x.reshape(-1) for x in arrays))
     return out.reshape(shape)
 
@@ -470,7 +445,7 @@ def _make_batched(name: str, impl, out_shape=lambda shape: shape):
 
 def _normal(seed0, seed1):
     """A standard normal from the attempt-0 uniforms (Box-Muller)."""
-    u, v = _uniform(seed0, seed1, 0), _uniform(seed0, seed1, 1)
+    u, v = counter_uniform(seed0, seed1, 0), counter_uniform(seed0, seed1, 1)
     return jnp.sqrt(-2.0 * jnp.log(u)) * cos_sin_turns(v)[0]
 
 
@@ -514,8 +489,8 @@ def _sequential_multinomial(
     def draw(remaining, i):
         p = 1.0 / (bins - i).astype(jnp.float32)
         i = i.astype(_U32)
-        words_i = jnp.stack([_triple32(words[:, 0] ^ _triple32(i + _GOLDEN)), words[:, 1] + i], 1)
-        seed0, seed1 = _lane_seeds(words_i, jnp.zeros(lanes, _U32))
+        words_i = jnp.stack([triple32(words[:, 0] ^ triple32(i + GOLDEN)), words[:, 1] + i], 1)
+        seed0, seed1 = lane_seeds(words_i, jnp.zeros(lanes, _U32))
         k = binomial_flat(seed0, seed1, remaining, jnp.full((lanes,), p))
         return remaining - k, k
 
@@ -617,151 +592,3 @@ def multinomial_equal(
         _key_words(key), total.astype(jnp.float32).reshape(1, 1)
     )
     return counts.reshape(bins).astype(jnp.int32)
-
-
-# --------------------------------------------------------------------------------------------
-# Plain uniforms and normals for environments whose randomness is many cheap draws per step
-
-
-def uniform(key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
-    """Uniforms on the open interval (0, 1), float32 with 24 bits, from one JAX key.
-
-    A drop-in for ``jax.random.uniform`` where a step needs dozens of draws per environment:
-    one threefry call turns the key into two seed words, then each draw is the counter-based
-    hash of this module (measured 4x cheaper than threefry per draw on the 2-core machine).
-    Draw ``c`` depends only on the key and ``c``, so results do not depend on batching.
-    """
-    words = jax.random.bits(key, (2,), jnp.uint32)
-    counter = jnp.arange(math.prod(shape), dtype=_U32).reshape(shape)
-    return materialise(_uniform(words[0], words[1], counter))
-
-
-def uniform_int(key: jax.Array, shape: tuple[int, ...], n: int) -> jax.Array:
-    """Integers on ``0 .. n - 1``, int32, one 32-bit threefry word each.
-
-    ``jax.random.randint`` draws two words per value and reduces them modulo the span, which
-    measured 7x the cost of the words alone (162 ns of a 1.3 us fisheries step for 10
-    actions). Here a power-of-two ``n`` takes the top bits, exactly uniform; any other ``n``
-    (below 2^16) takes the top 32 bits of ``word * n`` (Lemire's multiply-shift, without its
-    rejection step): each value's probability is within ``1 / 2^32`` of ``1 / n``.
-    """
-    if not isinstance(n, int | np.integer) or not 1 <= n < 2**16:
-        raise ValueError(f"n must be an int in [1, 65536), got {n!r}")
-    n = int(n)
-    if n == 1:
-        return jnp.zeros(shape, jnp.int32)
-    bits = jax.random.bits(key, shape, _U32)
-    if n & (n - 1) == 0:
-        return (bits >> (32 - n.bit_length() + 1)).astype(jnp.int32)
-    # floor(bits * n / 2^32) in 32-bit arithmetic: bits = hi * 2^16 + lo.
-    high = (bits >> 16) * _U32(n)
-    low = (bits & _U32(0xFFFF)) * _U32(n)
-    return ((high + (low >> 16)) >> 16).astype(jnp.int32)
-
-
-_MATERIALISE_WIDTH = 128
-
-
-def materialise(x: jax.Array) -> jax.Array:
-    """``x`` unchanged (bit for bit: float32 values that are finite, or any integers),
-    computed once.
-
-    XLA's CPU compiler fuses an elementwise computation into each of its consumers, which
-    then recompute it for every element they read: a few integer hashes per uniform become
-    dozens when one draw feeds a pedestrian's position, its visibility and its observation,
-    and a key's threefry rounds run again in every lane of every sampler that hashes it.
-    The output of a matrix product is always stored, so ``x`` goes through a product with the
-    identity over its last axis (in rows of 128 if longer), exact since each output has one
-    nonzero term (integers wrap around, so also for unsigned ones). Measured: one crosswalk
-    reset of 80 environments 53 -> 28 us on the 2-core machine.
-    """
-    x = jnp.asarray(x)
-    if jnp.issubdtype(x.dtype, jnp.integer):
-        return _materialise_bits(x)
-    x = x.astype(jnp.float32)
-    if x.ndim == 0:
-        return x
-    width = x.shape[-1]
-    if width <= _MATERIALISE_WIDTH:
-        return jnp.matmul(x, np.eye(width, dtype=x.dtype), precision=_HIGHEST)
-    size = x.size
-    rows = -(-size // _MATERIALISE_WIDTH)
-    flat = jnp.pad(x.reshape(-1), (0, rows * _MATERIALISE_WIDTH - size))
-    eye = np.eye(_MATERIALISE_WIDTH, dtype=x.dtype)
-    out = jnp.matmul(flat.reshape(rows, _MATERIALISE_WIDTH), eye, precision=_HIGHEST)
-    return out.reshape(-1)[:size].reshape(x.shape)
-
-
-def materialise_key(key: jax.Array) -> jax.Array:
-    """A JAX key (typed or raw uint32) computed once: see :func:`materialise`.
-
-    For keys made by ``jax.random.split(key, n)`` in a loop that then vmaps an environment
-    over them: XLA would otherwise fuse that split into every use of the environment's own
-    keys, running both threefry levels again for each (measured: 15% of a fisheries step).
-    """
-    if not jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
-        return materialise(key)
-    data = materialise(jax.random.key_data(key))
-    return jax.random.wrap_key_data(data, impl=jax.random.key_impl(key))
-
-
-def _materialise_bits(x: jax.Array) -> jax.Array:
-    """:func:`materialise` for 32-bit integers, as two exact float halves of 16 bits each.
-
-    Not an integer product: XLA's CPU compiler removes an integer product with the identity
-    (after splitting it over a concatenated operand, as threefry's output is), and integer
-    products run without vector instructions anyway.
-    """
-    if x.dtype.itemsize != 4 or x.ndim == 0:
-        raise ValueError(
-            f"materialise takes 32-bit integers with >= 1 axis, got {x.dtype}{x.shape}"
-        )
-    bits = jax.lax.bitcast_convert_type(x, _U32)
-    halves = jnp.stack([bits >> 16, bits & _U32(0xFFFF)], axis=-1).astype(jnp.float32)
-    halves = materialise(halves.reshape(*x.shape[:-1], 2 * x.shape[-1]))
-    halves = halves.reshape(*x.shape, 2).astype(_U32)
-    return jax.lax.bitcast_convert_type((halves[..., 0] << 16) | halves[..., 1], x.dtype)
-
-
-def box_muller(u1: jax.Array, u2: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Two independent standard normals from two independent uniforms on (0, 1)."""
-    radius = jnp.sqrt(-2.0 * jnp.log(u1))
-    cos, sin = cos_sin_turns(u2)
-    return radius * cos, radius * sin
-
-
-# Taylor coefficients of sin and cos at 0, in powers of x^2 (x within a quarter turn's half).
-_SIN_COEFFS = tuple((-1) ** k / math.factorial(2 * k + 1) for k in range(6))
-_COS_COEFFS = tuple((-1) ** k / math.factorial(2 * k) for k in range(6))
-
-
-def cos_sin_turns(t: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """``(cos 2 pi t, sin 2 pi t)`` in float32 from elementwise arithmetic only.
-
-    XLA's CPU backend calls the C library's scalar ``sinf`` / ``cosf`` element by element,
-    which keeps the whole fused loop around them scalar: measured 3x the cost of the crosswalk
-    observation on the 2-core machine. Here the angle, in turns, is split into the nearest
-    quarter turn ``q`` and a remainder ``x`` with ``|x| <= pi / 4``, where Taylor series to
-    x^11 / x^10 are accurate to float32 rounding (error < 1e-9 before rounding); the quarter
-    turn then permutes and negates them. Absolute error below 1e-6 for |t| <= 1 (tested).
-    """
-    t = jnp.asarray(t, jnp.float32)
-    quarters = jnp.round(4.0 * t)
-    x = (4.0 * t - quarters) * jnp.float32(math.pi / 2)
-    x2 = x * x
-    sin_x = x * _horner(_SIN_COEFFS, x2)
-    cos_x = _horner(_COS_COEFFS, x2)
-    q = quarters.astype(jnp.int32)
-    # Rotate (cos x, sin x) by q quarter turns: an odd q swaps them (negating the cosine),
-    # q = 2 or 3 (mod 4) negates both.
-    odd, half = (q & 1) == 1, (q & 2) == 2
-    cos = jnp.where(odd, -sin_x, cos_x)
-    sin = jnp.where(odd, cos_x, sin_x)
-    return jnp.where(half, -cos, cos), jnp.where(half, -sin, sin)
-
-
-def _horner(coeffs: tuple[float, ...], z: jax.Array) -> jax.Array:
-    out = jnp.float32(coeffs[-1])
-    for c in reversed(coeffs[:-1]):
-        out = out * z + jnp.float32(c)
-    return out

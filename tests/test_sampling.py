@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from envs_jax import sampling
+from envs_jax import random_draws, sampling
 
 
 @pytest.fixture(scope="module")
@@ -127,18 +127,6 @@ def test_log_pmfs_against_scipy():
     )
 
 
-def test_cos_sin_turns_match_numpy_in_float32():
-    t = np.linspace(-1.0, 1.0, 400_001, dtype=np.float32)
-    cos, sin = jax.jit(sampling.cos_sin_turns)(t)
-    angle = 2.0 * np.pi * t.astype(np.float64)
-    assert np.abs(np.asarray(cos) - np.cos(angle)).max() < 1e-6
-    assert np.abs(np.asarray(sin) - np.sin(angle)).max() < 1e-6
-    # The quarter turns land exactly.
-    c, s = sampling.cos_sin_turns(jnp.asarray([0.0, 0.25, 0.5, 0.75], jnp.float32))
-    np.testing.assert_array_equal(np.asarray(c), [1.0, 0.0, -1.0, 0.0])
-    np.testing.assert_array_equal(np.abs(np.asarray(s)), [0.0, 1.0, 0.0, 1.0])
-
-
 def test_log1p_matches_float64_to_a_few_ulp():
     # Down to 1e-12, where 1 + x rounds to 1 (XLA would also simplify (1 + x) - 1 to x), the
     # binomial's -p up to p = 1/2, and both sides of the series' range |x| <= 1/2.
@@ -150,44 +138,6 @@ def test_log1p_matches_float64_to_a_few_ulp():
     assert np.max(np.abs(got - ref) / np.abs(ref)) < 4e-7
 
 
-def test_box_muller_gives_standard_normal_pairs():
-    u = sampling.uniform(jax.random.key(3), (2, 200_000))
-    z1, z2 = (np.asarray(z, np.float64) for z in sampling.box_muller(u[0], u[1]))
-    for z in (z1, z2):
-        assert stats.kstest(z, "norm").pvalue > 1e-3
-    assert abs(np.corrcoef(z1, z2)[0, 1]) < 0.01  # 5 standard errors
-
-
-@pytest.mark.parametrize("shape", [(), (7,), (3, 62), (300,), (2, 129)])
-def test_materialise_is_the_identity_bit_for_bit(shape):
-    x = jax.random.normal(jax.random.key(0), shape) * 1e3
-    out = jax.jit(sampling.materialise)(x)
-    assert out.shape == x.shape and out.dtype == jnp.float32
-    np.testing.assert_array_equal(np.asarray(out), np.asarray(x))
-
-
-@pytest.mark.parametrize("dtype", [jnp.uint32, jnp.int32])
-@pytest.mark.parametrize("shape", [(1,), (5, 2), (300,)])
-def test_materialise_integers_bit_for_bit(dtype, shape):
-    # Every bit pattern class: threefry words, extremes, and values around 2^16.
-    words = jax.random.bits(jax.random.key(1), shape, jnp.uint32)
-    edges = np.array([0, 1, 0xFFFF, 0x10000, 0x7FFFFFFF, 0x80000000, 0xFFFFFFFF], np.uint32)
-    words = words.reshape(-1).at[: min(words.size, 7)].set(edges[: min(words.size, 7)])
-    x = jax.lax.bitcast_convert_type(words.reshape(shape), dtype)
-    out = jax.jit(sampling.materialise)(x)
-    assert out.dtype == x.dtype
-    np.testing.assert_array_equal(np.asarray(out), np.asarray(x))
-
-
-def test_materialise_key_keeps_the_key():
-    keys = jax.random.split(jax.random.key(5), 4)
-    out = jax.jit(jax.vmap(sampling.materialise_key))(keys)
-    np.testing.assert_array_equal(jax.random.key_data(out), jax.random.key_data(keys))
-    assert jax.random.key_impl(out) == jax.random.key_impl(keys)
-    raw = jax.random.PRNGKey(3)
-    np.testing.assert_array_equal(sampling.materialise_key(raw), raw)
-
-
 @pytest.mark.parametrize("size", [1, 4, 64])
 def test_compact_matches_nonzero(size):
     mask = jax.random.uniform(jax.random.key(size), (200,)) < 0.1
@@ -197,26 +147,6 @@ def test_compact_matches_nonzero(size):
     np.testing.assert_array_equal(np.asarray(valid), np.arange(size) < count)
     np.testing.assert_array_equal(np.asarray(idx)[:count], ref[:count])
     assert (np.asarray(idx)[count:] == 0).all()
-
-
-@pytest.mark.parametrize("n", [1, 2, 3, 4, 7, 10, 1000, 65535])
-def test_uniform_int_is_the_top_bits_of_word_times_n(n):
-    key = jax.random.key(n)
-    out = np.asarray(sampling.uniform_int(key, (5000,), n))
-    words = np.asarray(jax.random.bits(key, (5000,), jnp.uint32)).astype(np.uint64)
-    expected = np.zeros(5000, np.uint64) if n == 1 else (words * n) >> 32
-    np.testing.assert_array_equal(out, expected.astype(np.int32))
-    assert out.dtype == np.int32
-
-
-def test_uniform_int_frequencies_and_bad_n():
-    x = np.asarray(sampling.uniform_int(jax.random.key(0), (60000,), 6))
-    freq = np.bincount(x, minlength=6) / x.size
-    # 5 binomial standard errors
-    assert np.all(np.abs(freq - 1 / 6) < 5 * np.sqrt((1 / 6) * (5 / 6) / x.size))
-    for bad in (0, 2**16, 2.0):
-        with pytest.raises(ValueError, match="n must be"):
-            sampling.uniform_int(jax.random.key(0), (3,), bad)
 
 
 def test_sparse_multinomial_over_several_rounds_and_nested_vmap():
@@ -239,7 +169,7 @@ def test_each_lane_gets_its_own_sample_whichever_buffer_settles_it(which):
     # accepted attempt: the same as in batches of 256 lanes, where one buffer runs them all.
     lanes, half = 40960, 20480
     words = jax.random.bits(jax.random.key(8), (lanes, 2), jnp.uint32)
-    seed0, seed1 = sampling._lane_seeds(words, jnp.arange(lanes))
+    seed0, seed1 = random_draws.lane_seeds(words, jnp.arange(lanes))
     mean = jnp.concatenate([jnp.full(half, 12.0), jnp.geomspace(10.0, 3e4, half)])
     if which == "poisson":
         flat, args, pmf = sampling._poisson_flat, (mean,), stats.poisson(12.0).pmf
