@@ -45,7 +45,7 @@ import numpy as np
 
 from benchmarks import pipeline
 from benchmarks.env_throughput import jax_throughput
-from dcjax import devices, dqn, parallel, resume, sweep
+from dcjax import devices, dqn, parallel, presets, resume, sweep
 from dcjax.networks import mlp_qmodel
 from envs_jax import crosswalk as cw
 from envs_jax.fisheries import Fisheries, single_boat
@@ -105,8 +105,8 @@ def _time_settings(settings, repeats: int) -> list[dict]:
 def crosswalk_trainer(num_envs: int, chunk: int, eval_episodes: int, train_freq: int = 4):
     env = history_env()
     tp, ep = cw.train(), cw.evaluation()
-    qmodel = mlp_qmodel(example_observation(tp), 4, dqn.CROSSWALK_HIDDEN["dqn"], dueling=True)
-    config = dqn.crosswalk_config(
+    qmodel = mlp_qmodel(example_observation(tp), 4, presets.CROSSWALK_HIDDEN["dqn"], dueling=True)
+    config = presets.crosswalk_config(
         chunk * 100,
         num_envs=num_envs,
         eval_every=chunk,
@@ -156,8 +156,8 @@ def _crosswalk_rows(chunk: int, repeats: int, settings) -> list[dict]:
 def _fisheries_rows(n: int, repeats: int, run_counts) -> list[dict]:
     env, params = Fisheries(), single_boat()
     obs, _ = env.reset(jax.random.key(0), params)
-    qmodel = mlp_qmodel(obs, 4, dqn.FISHERIES_HIDDEN, heads=(1,))
-    fconfig = dqn.fisheries_config(
+    qmodel = mlp_qmodel(obs, 4, presets.FISHERIES_HIDDEN, heads=(1,))
+    fconfig = presets.fisheries_config(
         100 * 10_000, num_envs=n, train_start=0, eval_every=10_000, eval_episodes=10
     )
     trainer = dqn.make_train(fconfig, env, qmodel, params)
@@ -255,7 +255,7 @@ def main(argv=None) -> None:
 
     for size in (n, args.wide_num_envs):  # the learner's own checks, before any compilation
         try:
-            dqn.crosswalk_config(chunk * 100, num_envs=size, eval_every=chunk, train_start=0)
+            presets.crosswalk_config(chunk * 100, num_envs=size, eval_every=chunk, train_start=0)
         except ValueError as err:
             parser.error(f"--num-envs / --wide-num-envs {size}, --chunk {chunk}: {err}")
     if args.part is not None:  # a child of _child_rows

@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from dcjax import distributed, dqn, sweep
+from dcjax import distributed, dqn, presets, sweep
 from dcjax.evaluate import EvalResult, fixed_policy, make_evaluator, record_episode, switch_policy
 from dcjax.networks import mlp_qmodel
 from envs_jax import crosswalk as cw
@@ -222,11 +222,11 @@ def single(
     check_select(select)
     train_params = cw.single_pedestrian("train", env_name)
     eval_params = cw.single_pedestrian("eval", env_name)
-    env, qmodel, network = network_for(train_params, dqn.CROSSWALK_HIDDEN["single"])
+    env, qmodel, network = network_for(train_params, presets.CROSSWALK_HIDDEN["single"])
     # So that `evaluate` and `render` reload it, in its environment.
     network = {**network, "method": "single", "env": env_name}
     every = {} if eval_every is None else {"eval_every": eval_every}
-    config = dqn.crosswalk_config(
+    config = presets.crosswalk_config(
         budget,
         num_envs=num_envs,
         keep_best=select == "best",
@@ -234,7 +234,7 @@ def single(
         **every,
     )
     trainer = dqn.make_train(config, env, qmodel, train_params, eval_params)
-    hp = dqn.CROSSWALK_HPARAMS["single"]
+    hp = presets.CROSSWALK_HPARAMS["single"]
     run_seeds, hparams, settings = sweep.grid(hp, seeds)
     t0 = time.perf_counter()
     result = run_sweep(trainer, run_seeds, hparams, settings, out, "crosswalk_single")

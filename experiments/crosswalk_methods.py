@@ -35,7 +35,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from dcjax import checkpoint, corrections, dqn, vdn
+from dcjax import checkpoint, corrections, dqn, presets, vdn
 from dcjax import policy_evaluation as pe
 from dcjax.evaluate import make_evaluator
 from dcjax.networks import QModel, mlp_qmodel
@@ -124,7 +124,9 @@ CONTROLLER_EVALUATION = dict(
 
 
 def single_model() -> tuple[QModel, dict]:
-    _, model, network = network_for(cw.single_pedestrian("train"), dqn.CROSSWALK_HIDDEN["single"])
+    _, model, network = network_for(
+        cw.single_pedestrian("train"), presets.CROSSWALK_HIDDEN["single"]
+    )
     return model, network
 
 
@@ -164,15 +166,15 @@ def model(
     structure each run's own frozen network will have in ``HParams.q``)."""
     params = cw.train(env)
     if method == "dqn":
-        _, qmodel, network = network_for(params, dqn.CROSSWALK_HIDDEN["dqn"])
+        _, qmodel, network = network_for(params, presets.CROSSWALK_HIDDEN["dqn"])
     elif method == "single":
         qmodel, network = single_model()
     elif method == "controller_qpi":
-        _, qmodel, network = network_for(params, dqn.CROSSWALK_HIDDEN["dqn"])
+        _, qmodel, network = network_for(params, presets.CROSSWALK_HIDDEN["dqn"])
     elif method in CORRECTIONS:
         if lo_example is None:
             raise ValueError(f"{method} needs the frozen low-fidelity parameters (lo_example)")
-        hidden = dqn.CROSSWALK_HIDDEN["correction"]
+        hidden = presets.CROSSWALK_HIDDEN["correction"]
         obs = example_observation(params)
         zero = correction.delta_init == "zero"
         delta = mlp_qmodel(obs, len(params.accelerations), hidden, dueling=True, zero_head=zero)
@@ -269,7 +271,7 @@ def learner_config(preset: dict, samples: int) -> dqn.DQNConfig:
     """The crosswalk learner of an experiment preset (its evaluation cadence and episodes,
     its number of environments, whether its runs keep their best snapshot and any learner
     overrides) for a run of ``samples``."""
-    return dqn.crosswalk_config(
+    return presets.crosswalk_config(
         samples,
         num_envs=preset.get("num_envs", NUM_ENVS),
         eval_every=preset["eval_every"],

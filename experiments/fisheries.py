@@ -36,7 +36,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from dcjax import distributed, dqn, planning, sweep
+from dcjax import distributed, dqn, planning, presets, sweep
 from dcjax.evaluate import fixed_or_random_policy, make_evaluator
 from dcjax.networks import mlp_qmodel
 from envs_jax.fisheries import Fisheries, multi_boat, single_boat
@@ -166,13 +166,15 @@ def single_boat_network(params):
     obs, _ = Fisheries().reset(jax.random.key(0), params)
     # Dueling, one hidden layer of 16; output (1 boat, 4 local actions).
     network = {
-        "hidden": list(dqn.FISHERIES_HIDDEN),
+        "hidden": list(presets.FISHERIES_HIDDEN),
         "n_actions": len(params.actions),
         "dueling": True,
         "heads": [1],
         "obs_shape": list(obs.shape),
     }
-    qmodel = mlp_qmodel(obs, len(params.actions), dqn.FISHERIES_HIDDEN, dueling=True, heads=(1,))
+    qmodel = mlp_qmodel(
+        obs, len(params.actions), presets.FISHERIES_HIDDEN, dueling=True, heads=(1,)
+    )
     return qmodel, network
 
 
@@ -220,10 +222,12 @@ def single(
     params = single_boat()
     qmodel, network = single_boat_network(params)
     every = {} if eval_every is None else {"eval_every": eval_every}
-    config = dqn.fisheries_config(budget, num_envs=num_envs, keep_best=select == "best", **every)
+    config = presets.fisheries_config(
+        budget, num_envs=num_envs, keep_best=select == "best", **every
+    )
     trainer = dqn.make_train(config, Fisheries(), qmodel, params)
-    lrs = lrs or [dqn.FISHERIES_HPARAMS.lr]
-    run_seeds, hparams, settings = sweep.grid(dqn.FISHERIES_HPARAMS, seeds, lr=lrs)
+    lrs = lrs or [presets.FISHERIES_HPARAMS.lr]
+    run_seeds, hparams, settings = sweep.grid(presets.FISHERIES_HPARAMS, seeds, lr=lrs)
     t0 = time.perf_counter()
     result = run_sweep(trainer, run_seeds, hparams, settings, out, "fisheries_single")
     wall = time.perf_counter() - t0
@@ -269,8 +273,8 @@ def single(
             "num_envs": num_envs,
             "dqn": dataclasses.asdict(config),
             "hparams": {
-                "exploration_fraction": dqn.FISHERIES_HPARAMS.exploration_fraction,
-                "eps_end": dqn.FISHERIES_HPARAMS.eps_end,
+                "exploration_fraction": presets.FISHERIES_HPARAMS.exploration_fraction,
+                "eps_end": presets.FISHERIES_HPARAMS.eps_end,
                 "lr": lrs,
             },
             "network": network,

@@ -41,7 +41,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from dcjax import corrections, dqn, fusion, parallel, planning, sweep, vdn  # noqa: E402
+from dcjax import corrections, dqn, fusion, parallel, planning, presets, sweep, vdn  # noqa: E402
 from dcjax.evaluate import fixed_or_random_policy, make_evaluator, switch_policy  # noqa: E402
 from dcjax.networks import per_agent_qmodel, zero_params  # noqa: E402
 from envs_jax.fisheries import Fisheries, multi_boat, single_boat  # noqa: E402
@@ -192,7 +192,7 @@ def single_network(local):
 def config_for(preset: dict, samples: int, num_envs: int) -> dqn.DQNConfig:
     """The fisheries learner of a preset for a run of ``samples``: its evaluation cadence and
     whether its runs keep their best snapshot (``preset["select"]``, else the last network)."""
-    return dqn.fisheries_config(
+    return presets.fisheries_config(
         samples,
         num_envs=num_envs,
         eval_every=preset["eval_every"],
@@ -221,14 +221,14 @@ def single_networks(
         local,
         eval_env=Fisheries(),
     )
-    hp = sweep.stack([dqn.FISHERIES_HPARAMS] * len(seeds))
+    hp = sweep.stack([presets.FISHERIES_HPARAMS] * len(seeds))
     settings = [{"seed": s} for s in seeds]
     t0 = time.perf_counter()
     res = run_sweep(trainer, seeds, hp, settings, out, name)
     wall = time.perf_counter() - t0
     network = {
         "method": "single_boat",
-        "hidden": list(dqn.FISHERIES_HIDDEN),
+        "hidden": list(presets.FISHERIES_HIDDEN),
         "time_aware": time_aware,
     }
     flat, selected, scores = chosen_scores(res, trainer, local, preset.get("select", "final"))
@@ -252,7 +252,7 @@ def per_boat_single_q(single_q):
 def delta_network(obs0, n: int, n_actions: int, correction: CorrectionSettings):
     """The per-boat correction networks ``delta_i(s, .)`` (the full state in, 4 values out)."""
     zero = correction.delta_init == "zero"
-    return per_agent_qmodel(obs0, n, n_actions, dqn.FISHERIES_HIDDEN, zero_head=zero)
+    return per_agent_qmodel(obs0, n, n_actions, presets.FISHERIES_HIDDEN, zero_head=zero)
 
 
 def swept_correction(q_lo, delta_net, lo_example=None):
@@ -268,7 +268,7 @@ def correction_hparams(lam: float, lo=None) -> dqn.HParams:
     """Hyperparameters of a correction built with a regulariser: w = 1, its own lambda (0 turns
     the penalty off), and the frozen single network ``lo`` where it corrects one."""
     q = {"w": 1.0, "lam": lam, **({"lo": lo} if lo is not None else {})}
-    return dqn.FISHERIES_HPARAMS.replace(q=q)
+    return presets.FISHERIES_HPARAMS.replace(q=q)
 
 
 @holds_out
@@ -323,8 +323,8 @@ def figure(
                 "preset": preset,
                 "episodes": EPISODES,
                 "num_envs": num_envs,
-                "hparams": dataclasses.asdict(dqn.FISHERIES_HPARAMS),
-                "hidden": list(dqn.FISHERIES_HIDDEN),
+                "hparams": dataclasses.asdict(presets.FISHERIES_HPARAMS),
+                "hidden": list(presets.FISHERIES_HIDDEN),
                 "machine": machine(),
             },
         }
@@ -352,7 +352,7 @@ def figure(
 
     # -- the learned methods on the 10-boat problem: three programs -------------------------
     # Per-boat networks on the full state: decomposed DQN's Q, and the corrections' delta.
-    per_boat = per_agent_qmodel(obs0, n, n_actions, dqn.FISHERIES_HIDDEN)
+    per_boat = per_agent_qmodel(obs0, n, n_actions, presets.FISHERIES_HIDDEN)
     delta_net = delta_network(obs0, n, n_actions, correction)
     correction_cfg = config_for(preset, preset["correction"], num_envs)
     dqn_cfg = config_for(preset, preset["dqn"], num_envs)
@@ -382,8 +382,8 @@ def figure(
             for name, (prior, lam) in CORRECTIONS.items()
         ]
 
-    hp_plain = [dqn.FISHERIES_HPARAMS] * len(run_seeds)
-    boats_vdn = vdn.vdn_agents(jnp.zeros(1), local_values, n_actions, dqn.FISHERIES_HIDDEN)
+    hp_plain = [presets.FISHERIES_HPARAMS] * len(run_seeds)
+    boats_vdn = vdn.vdn_agents(jnp.zeros(1), local_values, n_actions, presets.FISHERIES_HIDDEN)
     single_wall = 0.0
     programs = {  # name -> (trainer, variants(single params))
         "corrections": (
@@ -439,7 +439,7 @@ def figure(
         wall = (time.perf_counter() - t0) / len(pending)
         for j, (method, _, samples, extra_wall) in enumerate(pending):
             part = res.select(list(range(j * len(run_seeds), (j + 1) * len(run_seeds))))
-            network = {"method": method, "hidden": list(dqn.FISHERIES_HIDDEN), "boats": n}
+            network = {"method": method, "hidden": list(presets.FISHERIES_HIDDEN), "boats": n}
             rows = slice(j * len(run_seeds), (j + 1) * len(run_seeds))
             hp_part = jax.tree.map(lambda x, rows=rows: x[rows], hp)
             flat, selected, scores = chosen_scores(part, trainer, params, preset["select"], hp_part)
@@ -552,7 +552,7 @@ def time_aware(out, preset, results, run_seeds, num_envs, key, refs, correction,
                 params,
                 eval_env=env,
             ),
-            [dqn.FISHERIES_HPARAMS.replace(q={"w": 1.0, "lo": p}) for p in single_params],
+            [presets.FISHERIES_HPARAMS.replace(q={"w": 1.0, "lo": p}) for p in single_params],
             preset["single"] + preset["correction"],
             single_wall,
         ),
@@ -560,11 +560,11 @@ def time_aware(out, preset, results, run_seeds, num_envs, key, refs, correction,
             dqn.make_train(
                 dqn_cfg,
                 GlobalReward(learn_env),
-                per_agent_qmodel(obs0, n, n_actions, dqn.FISHERIES_HIDDEN),
+                per_agent_qmodel(obs0, n, n_actions, presets.FISHERIES_HIDDEN),
                 params,
                 eval_env=env,
             ),
-            [dqn.FISHERIES_HPARAMS] * len(run_seeds),
+            [presets.FISHERIES_HPARAMS] * len(run_seeds),
             preset["dqn"],
             0.0,
         ),
@@ -573,12 +573,12 @@ def time_aware(out, preset, results, run_seeds, num_envs, key, refs, correction,
                 dqn_cfg,
                 learn_env,
                 vdn.vdn_agents(
-                    local_example, time_aware_local_values, n_actions, dqn.FISHERIES_HIDDEN
+                    local_example, time_aware_local_values, n_actions, presets.FISHERIES_HIDDEN
                 ),
                 params,
                 eval_env=env,
             ),
-            [dqn.FISHERIES_HPARAMS] * len(run_seeds),
+            [presets.FISHERIES_HPARAMS] * len(run_seeds),
             preset["dqn"],
             0.0,
         ),
@@ -592,7 +592,7 @@ def time_aware(out, preset, results, run_seeds, num_envs, key, refs, correction,
         res = run_sweep(trainer, run_seeds, hp, settings, out, f"f1_{name}", mode="vmap")
         wall = time.perf_counter() - t0
         flat, selected, scores = chosen_scores(res, trainer, params, preset["select"], hp)
-        network = {"method": name, "hidden": list(dqn.FISHERIES_HIDDEN), "boats": n}
+        network = {"method": name, "hidden": list(presets.FISHERIES_HIDDEN), "boats": n}
         extra = with_selected(None, selected, len(run_seeds))
         save_policies(res, trainer, settings, out, f"f1_{name}", network, extra, flat_params=flat)
         discard_state(out, f"f1_{name}")

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dcjax import checkpoint, memory
+from dcjax import checkpoint, memory, presets
 from dcjax.networks import mlp_qmodel
 from experiments import crosswalk as cw_exp
 from experiments import fisheries as fi_exp
@@ -188,7 +188,7 @@ def test_runs_of_one_trainer_are_rescored_by_one_evaluator():
 
     params = single_boat()
     qmodel, _ = fi_exp.single_boat_network(params)
-    config = dqn.fisheries_config(2000, num_envs=4, eval_every=2000, eval_episodes=8)
+    config = presets.fisheries_config(2000, num_envs=4, eval_every=2000, eval_episodes=8)
     trainer = dqn.make_train(config, Fisheries(), qmodel, params)
     a = greedy_evaluator(trainer, Fisheries, params, 8, 20)
     assert greedy_evaluator(trainer, Fisheries, params, 8, 20) is a
@@ -211,11 +211,11 @@ def test_a_sweeps_state_stays_until_its_results_are_recorded(tmp_path):
 
     params = single_boat()
     qmodel, _ = fi_exp.single_boat_network(params)
-    config = dqn.fisheries_config(
+    config = presets.fisheries_config(
         1200, num_envs=4, eval_every=400, eval_episodes=4, buffer_size=2000, train_start=400
     )
     trainer = dqn.make_train(config, Fisheries(), qmodel, params)
-    args = (trainer, [0], sweep.stack([dqn.FISHERIES_HPARAMS]), [{"seed": 0}], tmp_path, "s")
+    args = (trainer, [0], sweep.stack([presets.FISHERIES_HPARAMS]), [{"seed": 0}], tmp_path, "s")
     done = training.run_sweep(*args, checkpoint_every=1)
     path = training.state_path(tmp_path, "s")
     assert path.exists()  # the caller has recorded nothing yet
