@@ -18,7 +18,8 @@ import pytest
 
 from dcjax import checkpoint
 from envs_jax import crosswalk as cw
-from experiments import crosswalk_curves, crosswalk_pareto, policy_slices, reproduce
+from experiments import crosswalk_curves, crosswalk_pareto, policy_slices
+from experiments import report as report_module
 from experiments.crosswalk_methods import load_q
 
 # --------------------------------------------------------------------------------------------
@@ -127,8 +128,8 @@ def test_claims_faster_safe_and_frontier_domination():
     rarer_claim = claims.faster_safe("rarer", "", rarer, single_ref, fastest)
     assert rarer_claim.verdict == stats.INCONCLUSIVE
     front_a = [(8.0, 1.0), (9.0, 0.0)]
-    assert reproduce.dominated_share(front_a, [(8.5, 1.0), (10.0, 0.0)]) == 1.0
-    assert reproduce.dominated_share(front_a, [(7.0, 3.0), (10.0, 0.0)]) == 0.5
+    assert report_module.dominated_share(front_a, [(8.5, 1.0), (10.0, 0.0)]) == 1.0
+    assert report_module.dominated_share(front_a, [(7.0, 3.0), (10.0, 0.0)]) == 0.5
 
 
 def test_slice_history_is_the_constant_speed_drive_seen_through_the_occlusion():
@@ -222,7 +223,7 @@ def reproduced(tmp_path_factory):
 
 
 def _numbers(report: str) -> str:
-    return report.split(reproduce.TIMING)[0]
+    return report.split(report_module.TIMING)[0]
 
 
 @pytest.mark.slow
@@ -244,7 +245,7 @@ def test_a_killed_run_resumes_to_the_uninterrupted_report(reproduced):
 def test_report_structure_and_sane_numbers(reproduced):
     a, _, _ = reproduced
     report = (a / "report.md").read_text()
-    for heading in ("## F1", "## F2", "## F3", "## F4", "## F5", reproduce.TIMING):
+    for heading in ("## F1", "## F2", "## F3", "## F4", "## F5", report_module.TIMING):
         assert heading in report
     for figure in ("fisheries.png", "pareto.png", "curves.png", "slices.png", "budget.png"):
         assert f"]({figure})" in report
@@ -340,6 +341,6 @@ def test_claims_over_budgets_and_frontiers():
     # Frontier dominance, resampled: a's single point beats every point of b's.
     a = [_run(k, 0.0, 8.0 + 0.1 * k) for k in range(3)]
     b = [_run(k, 0.01, 10.0 + k) for k in range(3)]
-    share = reproduce.frontier_share
+    share = report_module.frontier_share
     assert claims.dominates("a over b", "yes", a, b, share).verdict == stats.HOLDS
     assert claims.dominates("b over a", "yes", b, a, share).verdict == stats.DOES_NOT_HOLD
