@@ -162,9 +162,9 @@ def small_trainer(total=4000, chunk=2000, keep_best=False):
     return dqn.make_train(cfg, env, mlp_qmodel(jnp.zeros(N_STATES), N_ACTIONS, (8,)), params)
 
 
-def run_ok(script: str, timeout: int) -> None:
+def run_ok(script: str, timeout: int) -> str:
     """Run ``script`` in a fresh interpreter (its own JAX devices) from the project root;
-    it must print ok."""
+    it must print ok. Returns what it printed."""
     out = subprocess.run(
         [sys.executable, "-c", script],
         capture_output=True,
@@ -173,3 +173,4 @@ def run_ok(script: str, timeout: int) -> None:
         timeout=timeout,
     )
     assert out.returncode == 0 and "ok" in out.stdout, out.stderr[-3000:]
+    return out.stdout
