@@ -231,7 +231,8 @@ def join_processes(argv: list[str] | None = None) -> bool:
     (or ``--distributed``, or JAX's environment variables), join the other processes of a
     multi-process run (:func:`dcjax.distributed.initialize`), before JAX starts. The command's
     own parser accepts the same options (:func:`dcjax.distributed.add_arguments`)."""
-    parser = argparse.ArgumentParser(add_help=False)
+    # no abbreviations: the command's own options are left to its parser, whatever they are
+    parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     distributed.add_arguments(parser)
     args, _ = parser.parse_known_args(sys.argv[1:] if argv is None else argv)
     return distributed.from_arguments(args, parser)

@@ -124,3 +124,15 @@ def test_only_process_zero_writes_results_figures_and_checkpoints(tmp_path, monk
     assert list((tmp_path / "other").iterdir()) == []
     names = sorted(p.name for p in (tmp_path / "first").iterdir())
     assert names == [".dcjax.lock", "figure.png", "results.json", "state.npz"]
+
+
+def test_a_command_joins_only_when_asked_and_names_a_bad_setting(monkeypatch, capsys):
+    from experiments.common import join_processes
+
+    for name in distributed.ENV.values():
+        monkeypatch.delenv(name, raising=False)
+    # the command's own options, even ones that start like these, are left alone
+    assert join_processes(["--out", "x", "--num-envs", "4", "--process", "1"]) is False
+    with pytest.raises(SystemExit):
+        join_processes(["--coordinator", "h:1234", "--num-processes", "2"])
+    assert "missing: process_id" in capsys.readouterr().err

@@ -222,10 +222,10 @@ def test_state_checkpoints_come_by_chunks_or_by_time(tmp_path, monkeypatch):
     saved: list[int] = []
     real_save, real_chunk = checkpoint.save, parallel.Executor.chunk
 
-    def timed_save(path, tree, config=None):
+    def timed_save(path, tree, config=None, **kwargs):
         saved.append(config["chunk"])
         clock[0] += took["save"]
-        return real_save(path, tree, config)
+        return real_save(path, tree, config, **kwargs)
 
     def timed_chunk(self, state, hparams):
         clock[0] += took["chunk"]
