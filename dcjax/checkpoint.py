@@ -66,16 +66,18 @@ def atomic_file(path: Path | str, mode: str = "wb"):
     file's own are 0600, and results written with them could not be read by anyone else
     sharing the results directory. If the block raises (a full disk, Ctrl-C in the middle
     of a checkpoint of several GB), the temporary file is removed and ``path`` is left as it
-    was. With several processes (:mod:`dcjax.distributed`) only process 0's file is kept."""
+    was. With several processes (:mod:`dcjax.distributed`) only process 0 writes: the
+    others' blocks write to the null device."""
     path = Path(path)
+    if not distributed.is_writer():
+        with open(os.devnull, mode) as f:
+            yield f
+        return
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
     try:
         with os.fdopen(fd, mode) as f:
             yield f
-        if not distributed.is_writer():  # one of several processes, not the one that writes
-            os.unlink(tmp)
-            return
         os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     except BaseException:

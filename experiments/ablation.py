@@ -61,6 +61,7 @@ from experiments.common import (
     shifted_seeds,
     use_all_cores,
     write_json,
+    write_text,
 )
 from experiments.crosswalk import chosen_metrics  # noqa: E402
 from experiments.fisheries import chosen_scores  # noqa: E402
@@ -530,8 +531,7 @@ def write_md(payload: dict, path: Path) -> None:
             f"Wall time of the invocation that finished it: {payload['wall_time_s'] / 60:.1f} "
             "min (a resumed run's earlier invocations are not counted).",
         ]
-    if distributed.is_writer():
-        path.write_text("\n".join(lines) + "\n")
+    write_text(path, "\n".join(lines) + "\n")
 
 
 def plot(payload: dict, path: Path) -> None:

@@ -30,6 +30,12 @@ def write_json(path: Path, payload: dict) -> None:
     distributed.barrier(f"results {path}")  # several processes: the others read it next
 
 
+def write_text(path: Path, text: str) -> None:
+    """Write a report atomically (with several processes: process 0 writes it)."""
+    with checkpoint.atomic_file(path, "w") as f:
+        f.write(text)
+
+
 class BadResults(ValueError):
     """A results file that cannot be read whole."""
 

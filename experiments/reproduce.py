@@ -44,6 +44,7 @@ from experiments.common import (
     read_json,
     use_all_cores,
     write_json,
+    write_text,
 )
 from experiments.training import SELECT_HELP, SELECTIONS, check_select
 
@@ -133,11 +134,7 @@ def run(
         write_json(log_path, log)
     write_json(out / "claims.json", {"settings": settings, "claims": report.all_claims(out)})
     report_path = out / "report.md"
-    text = report.render_report(out, log)
-    if distributed.is_writer():
-        tmp = report_path.with_suffix(".md.tmp")
-        tmp.write_text(text)
-        tmp.replace(report_path)
+    write_text(report_path, report.render_report(out, log))
     return report_path
 
 

@@ -22,7 +22,7 @@ from pathlib import Path
 from dcjax import distributed, stats
 from experiments import ablation
 from experiments import crosswalk_methods as cm
-from experiments.common import read_json, shifted_seeds, write_json
+from experiments.common import read_json, shifted_seeds, write_json, write_text
 from experiments.report import f2_claims
 
 
@@ -119,9 +119,7 @@ def write_md(result: dict, path: Path) -> None:
         f"Methods: {', '.join(cm.LABELS[m] for m in ('dqn', 'maxsum', 'maxmin'))} and both "
         "corrections.",
     ]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if distributed.is_writer():
-        path.write_text("\n".join(lines) + "\n")
+    write_text(path, "\n".join(lines) + "\n")
 
 
 def main(argv=None) -> None:
