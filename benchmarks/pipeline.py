@@ -102,7 +102,7 @@ def _side_timings(ex, state, hparams) -> tuple[float, float]:
             out.append(_time(lambda prog=prog: prog(state, hparams)))
         else:
             single = jax.jit(fn)
-            out.append(_time(lambda single=single: parallel._on_every_run(single, state, hparams)))
+            out.append(_time(lambda single=single: parallel.concurrently(single, state, hparams)))
     return out[0], out[1] / UPDATES_TIMED
 
 

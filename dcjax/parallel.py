@@ -179,7 +179,7 @@ def _host_stack(trees: list):
     return jax.tree.map(lambda *xs: _on_host(np.stack, *xs), *trees)
 
 
-def _on_every_run(fn, *per_run_args: list, compiled: bool = True) -> list:
+def concurrently(fn, *per_run_args: list, compiled: bool = True) -> list:
     """``fn`` on every run's arguments at once, one Python thread per run, each waiting for
     its run's result (XLA releases the GIL while a program executes).
 
@@ -244,22 +244,25 @@ class Executor:
             return _spread(tree, self.num_runs, self.padded, self.mesh)
         return [jax.device_put(_run(tree, i), _map_device(i)) for i in range(self.num_runs)]
 
-    def gather(self, tree):
+    def gather(self, tree, part=None):
+        """``part``: a function that picks fields of a tree of runs (any leading axis), applied
+        before anything is fetched."""
+        part = part or (lambda t: t)
         if self.mode == "vmap":
-            return _gather(tree, self.num_runs, self.mesh)
-        return _host_stack(tree)
+            return _gather(part(tree), self.num_runs, self.mesh)
+        return _host_stack([part(t) for t in tree])
 
     def init(self, keys, hparams):
         if self.mode == "vmap":
             return self._init(keys, hparams)
-        return _on_every_run(self._init, keys, hparams, compiled=False)
+        return concurrently(self._init, keys, hparams, compiled=False)
 
     def chunk(self, state, hparams) -> tuple[Any, dict[str, np.ndarray]]:
         """One chunk of every run; the metrics on the host, (runs,) each."""
         if self.mode == "vmap":
             state, metrics = self._chunk(state, hparams)
             return state, {k: _fetch(v)[: self.num_runs] for k, v in metrics.items()}
-        outs = _on_every_run(self._chunk, state, hparams, compiled=self._chunk_ran)
+        outs = concurrently(self._chunk, state, hparams, compiled=self._chunk_ran)
         self._chunk_ran = True
         metrics = _host_stack([m for _, m in outs])
         return [s for s, _ in outs], metrics
@@ -270,7 +273,7 @@ class Executor:
             fn, _ = program(self.trainer.train, self.padded)
             return self.gather(fn(keys, hparams))
         return _host_stack(
-            _on_every_run(_single(self.trainer.train), keys, hparams, compiled=False)
+            concurrently(_single(self.trainer.train), keys, hparams, compiled=False)
         )
 
     def template(self, keys, hparams):

@@ -115,6 +115,14 @@ def train(
     return state, {k: np.asarray(v) for k, v in metrics.items()}
 
 
+def policy_state(state):
+    """A TrainState with only what the runs' networks need: the parameters, the best
+    snapshot and the counters (no replay buffer, optimiser or target network, environments)."""
+    return state.replace(
+        target_params=None, opt_state=None, buffer=None, env_state=None, obs=None
+    )
+
+
 _now = time.perf_counter  # the clock of the checkpoint schedule (a seam for its test)
 
 
@@ -134,6 +142,7 @@ def run(
     desc: str = "training",
     mode: str = "map",
     num_chunks: int | None = None,
+    full_state: bool = True,
 ) -> SweepResult:
     """Train every run chunk by chunk; resume from ``checkpoint_path`` if it exists.
 
@@ -150,6 +159,9 @@ def run(
     crosswalk DQN runs took 5-8 s to save, about as long as a chunk of their training).
     Where it is saved changes no result. ``save_last=False`` skips the save after the last
     chunk, for a caller that keeps the result itself and would only delete the file.
+    ``full_state=False``: the result's state holds the policy only (:func:`policy_state`),
+    for a caller that only saves and scores the networks: fetching every run's replay buffer
+    to the host costs seconds and doubles the sweep's memory.
     """
     num_runs = parallel.count_runs(keys, hparams)
     settings = settings or [{} for _ in range(num_runs)]
@@ -234,7 +246,7 @@ def run(
     log.close()
     stacked = log.stacked()
     return SweepResult(
-        state=ex.gather(state),
+        state=ex.gather(state, part=None if full_state else policy_state),
         metrics=stacked,
         wall_time_s=time.perf_counter() - t0,
         resumed_from_chunk=resumed,

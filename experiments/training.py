@@ -10,7 +10,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from dcjax import checkpoint, distributed, sweep
+from dcjax import checkpoint, distributed, parallel, sweep
 from dcjax.dqn import HParams, Trainer
 from dcjax.evaluate import make_evaluator
 
@@ -68,6 +68,7 @@ def run_sweep(
         desc=name,
         mode=mode,
         num_chunks=num_chunks,
+        full_state=False,  # the callers save and score the networks only
     )
     record_diverged(out, name, result, settings)
     return result
@@ -219,7 +220,10 @@ def rescore_rows(
     run = greedy_evaluator(trainer, make_env, params, episodes, max_steps)
     hypers = hypers or [None] * len(flat)
     key = jax.random.key(seed)
-    return [run(key, (jax.numpy.asarray(r), q)) for r, q in zip(flat, hypers, strict=True)]
+    # Each row its own call of the one program, the rows executed concurrently (the same
+    # results as one after the other: parallel.concurrently).
+    score = lambda row, hyper: run(key, (jax.numpy.asarray(row), hyper))
+    return parallel.concurrently(score, list(flat), hypers, compiled=False)
 
 
 def with_selected(extra: dict | list[dict] | None, selected: list | None, runs: int):

@@ -199,6 +199,9 @@ def test_runs_of_one_trainer_are_rescored_by_one_evaluator():
     np.testing.assert_array_equal(first, again)
     greedy_evaluator.cache_clear()  # a fresh one compiles anew and gives the same scores
     np.testing.assert_array_equal(fi_exp.rescore(trainer, params, flat), first)
+    # The rows are scored concurrently: each as it scores alone.
+    for i in range(len(flat)):
+        np.testing.assert_array_equal(fi_exp.rescore(trainer, params, flat[i : i + 1])[0], first[i])
 
 
 def test_a_sweeps_state_stays_until_its_results_are_recorded(tmp_path):

@@ -294,3 +294,19 @@ def test_a_shorter_budget_in_a_longer_program_is_the_shorter_run():
         sweep.run(long_trainer, keys, hp_b, progress=False, num_chunks=0)
     with pytest.raises(ValueError, match="schedule_samples"):
         dqn.HParams(schedule_samples=-1.0).check()
+
+
+@pytest.mark.parametrize("mode", ["map", "vmap"])
+def test_a_policy_only_result_holds_the_same_networks_and_no_buffer(mode):
+    trainer = small_trainer(total=4000, chunk=2000)
+    seeds, hp, settings = sweep.grid(dqn.HParams(lr=1e-3), 3)
+    keys = sweep.run_keys(seeds)
+    common = dict(settings=settings, progress=False, mode=mode)
+    full = sweep.run(trainer, keys, hp, **common)
+    policy = sweep.run(trainer, keys, hp, full_state=False, **common)
+    np.testing.assert_array_equal(np.asarray(policy.state.params), np.asarray(full.state.params))
+    np.testing.assert_array_equal(np.asarray(policy.state.samples), np.asarray(full.state.samples))
+    assert full.state.buffer is not None
+    for field in ("buffer", "opt_state", "target_params", "env_state", "obs"):
+        assert getattr(policy.state, field) is None
+    np.testing.assert_array_equal(policy.metrics["eval_score"], full.metrics["eval_score"])
