@@ -50,7 +50,7 @@ from dcjax.networks import mlp_qmodel
 from envs_jax import crosswalk as cw
 from envs_jax.fisheries import Fisheries, single_boat
 from experiments.common import machine, out_dir, positive_int, use_all_cores, write_json
-from experiments.crosswalk import example_observation, history_env
+from experiments.crosswalk_problem import example_observation, history_env
 
 
 def _time_settings(settings, repeats: int) -> list[dict]:

@@ -6,9 +6,9 @@ of the same shape as ``delta``: a fused decomposition of frozen networks, a DP t
 rule-based controller's value, or zero (then this is plain DQN). It is a closure of the
 Q-model, not part of its parameters: it gets no gradient and no optimizer state.
 
-The correction weight ``w`` is the Q-model's hyperparameter (``HParams.q``), so a sweep can vary
-it without recompiling; its default is 1 for the fisheries and 0.1 for the crosswalk (the
-released experiments).
+The correction weight ``w`` is the Q-model's hyperparameter (:class:`Hyper`, the run's
+``HParams.q``), so a sweep can vary it without recompiling; both case studies use the paper's
+w = 1 (the 2019 crosswalk script used 0.1).
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+from flax import struct
 
 from dcjax import fusion
 from dcjax.networks import QModel
@@ -39,6 +40,23 @@ def multiplicative(obs, q_lo, delta, w):
 FORMS: dict[str, Combine] = {"additive": additive, "multiplicative": multiplicative}
 
 
+@struct.dataclass
+class Hyper:
+    """A correction's own hyperparameters (its ``HParams.q``), each run's own in a sweep."""
+
+    w: Any = 1.0  # the correction weight
+    lam: Any = None  # the regularisation weight, for a regularised correction only
+    lo: Any = None  # the frozen low-fidelity parameters, where each run corrects its own
+
+
+@struct.dataclass
+class PriorChoice:
+    """``Hyper.lo`` of a correction of several priors (:func:`switch_q_lo`)."""
+
+    prior: Any  # int32: which prior
+    params: Any  # its parameters (every prior takes the same structure)
+
+
 def corrected(
     q_lo: QLo,
     delta: QModel,
@@ -51,11 +69,10 @@ def corrected(
 
     ``form``: "additive", "multiplicative", or any differentiable ``f(obs, q_lo, delta, w)``.
     ``regularization`` = lambda > 0 adds ``lambda * mean(delta^2)`` to the loss; lambda is then
-    ``hyper["lam"]``, sweepable like ``w`` (a sweep may include 0).
-    ``hyper``: ``{"w": weight}`` (sweepable), plus ``"lam"`` when regularised. With
-    ``lo_params`` (a pytree), ``q_lo`` is called as ``q_lo(obs, lo)`` and ``hyper`` also has
-    ``"lo": lo_params``: each run of a sweep can then correct its own frozen network (stacked
-    into ``HParams.q``), still without gradients or optimizer state for it.
+    ``Hyper.lam``, sweepable like ``w`` (a sweep may include 0). With ``lo_params`` (a pytree),
+    ``q_lo`` is called as ``q_lo(obs, lo)`` with ``lo = Hyper.lo``: each run of a sweep can
+    then correct its own frozen network (stacked into ``HParams.q``), still without gradients
+    or optimizer state for it. The model's default ``hyper`` is a :class:`Hyper` of these.
     """
     combine = FORMS.get(form) if isinstance(form, str) else form
     if combine is None:
@@ -66,24 +83,22 @@ def corrected(
     def frozen(obs, hyper):
         if lo_params is None:
             return jax.lax.stop_gradient(q_lo(obs))
-        lo = lo_params if hyper is None else hyper["lo"]
+        lo = lo_params if hyper is None else hyper.lo
         return jax.lax.stop_gradient(q_lo(obs, jax.lax.stop_gradient(lo)))
 
     def apply(params, obs, hyper):
-        w = weight if hyper is None else hyper["w"]
+        w = weight if hyper is None else hyper.w
         return combine(obs, frozen(obs, hyper), delta.apply(params, obs, None), w)
 
     penalty = None
-    hyper: dict[str, Any] = {"w": float(weight)}
     if regularization > 0:
-        hyper["lam"] = float(regularization)
 
         def penalty(params, obs, hyper):
-            lam = regularization if hyper is None else hyper["lam"]
+            lam = regularization if hyper is None else hyper.lam
             return lam * jnp.mean(delta.apply(params, obs, None) ** 2)
 
-    if lo_params is not None:
-        hyper["lo"] = lo_params
+    lam = float(regularization) if regularization > 0 else None
+    hyper = Hyper(w=float(weight), lam=lam, lo=lo_params)
     return QModel(init=delta.init, apply=apply, hyper=hyper, mix=delta.mix, penalty=penalty)
 
 
@@ -115,10 +130,10 @@ def decomposed_q_lo(
 
 def switch_q_lo(*q_los: Callable[[jax.Array, Any], jax.Array]) -> Callable:
     """Several low-fidelity values in one Q-model, chosen per run: ``q(obs, lo)`` is
-    ``q_los[lo["prior"]](obs, lo["params"])``.
+    ``q_los[lo.prior](obs, lo.params)`` for a :class:`PriorChoice` ``lo``.
 
-    Pass it to :func:`corrected` with ``lo_params={"prior": i, "params": p}``: ``prior`` is then
-    a hyperparameter (``HParams.q["lo"]``), so corrections of several priors train as one sweep
+    Pass it to :func:`corrected` with ``lo_params=PriorChoice(i, p)``: the prior is then a
+    hyperparameter (``Hyper.lo.prior``), so corrections of several priors train as one sweep
     and compile once. Every ``q_los[j]`` takes ``(obs, params)`` with the same ``params``
     structure (a prior without parameters ignores them). Vmapped over runs, every prior is
     evaluated and each run's own is selected; all must return the same shape.
@@ -128,7 +143,7 @@ def switch_q_lo(*q_los: Callable[[jax.Array, Any], jax.Array]) -> Callable:
     branches = [lambda obs, params, f=f: f(obs, params) for f in q_los]
 
     def q(obs, lo):
-        return jax.lax.switch(lo["prior"], branches, obs, lo["params"])
+        return jax.lax.switch(lo.prior, branches, obs, lo.params)
 
     return q
 

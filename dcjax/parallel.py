@@ -272,9 +272,7 @@ class Executor:
         if self.mode == "vmap":
             fn, _ = program(self.trainer.train, self.padded)
             return self.gather(fn(keys, hparams))
-        return _host_stack(
-            concurrently(_single(self.trainer.train), keys, hparams, compiled=False)
-        )
+        return _host_stack(concurrently(_single(self.trainer.train), keys, hparams, compiled=False))
 
     def template(self, keys, hparams):
         """The shapes of the real runs' state (leading runs axis), for a checkpoint restore."""

@@ -118,9 +118,7 @@ def train(
 def policy_state(state):
     """A TrainState with only what the runs' networks need: the parameters, the best
     snapshot and the counters (no replay buffer, optimiser or target network, environments)."""
-    return state.replace(
-        target_params=None, opt_state=None, buffer=None, env_state=None, obs=None
-    )
+    return state.replace(target_params=None, opt_state=None, buffer=None, env_state=None, obs=None)
 
 
 _now = time.perf_counter  # the clock of the checkpoint schedule (a seam for its test)

@@ -49,6 +49,7 @@ from experiments import (
     fisheries_f1,  # noqa: E402
     plotting,  # noqa: E402
 )
+from experiments import fisheries_methods as fm  # noqa: E402
 from experiments.common import (
     command,
     holds_out,
@@ -63,9 +64,8 @@ from experiments.common import (
     write_json,
     write_text,
 )
-from experiments.crosswalk import chosen_metrics  # noqa: E402
-from experiments.fisheries import chosen_scores  # noqa: E402
-from experiments.training import discard_state, run_sweep, save_policies  # noqa: E402
+from experiments.crosswalk_problem import chosen_metrics  # noqa: E402
+from experiments.training import discard_state, run_sweep, train_and_save  # noqa: E402
 
 PRESETS = {
     "full": {
@@ -157,8 +157,8 @@ class FisheriesCell:
     lam: float = 0.0
 
     @property
-    def correction(self) -> fisheries_f1.CorrectionSettings:
-        return fisheries_f1.CorrectionSettings(self.reward, self.delta_init)
+    def correction(self) -> fm.CorrectionSettings:
+        return fm.CorrectionSettings(self.reward, self.delta_init)
 
 
 FISHERIES_CELLS = {
@@ -245,15 +245,13 @@ def run(
         """Train one sweep of the seeds, keep each run's best snapshot scored on new episodes,
         save the networks; record the per-seed metrics under ``name``."""
         t0 = time.perf_counter()
-        result = run_sweep(trainer, run_seeds, hp, settings, out, name, mode="vmap")
-        flat, selected, scored = chosen_metrics(
-            result, trainer, eval_params, "best", preset["episodes"], hp, base_seed
+        score = lambda r: chosen_metrics(
+            r, trainer, eval_params, "best", preset["episodes"], hp, base_seed
         )
-        extra = [
-            {**(extra[i] if extra else {}), "selected": selected[i]} for i in range(len(run_seeds))
-        ]
-        paths = save_policies(result, trainer, settings, out, name, network, extra, tags, flat)
-        discard_state(out, name)
+        trained = train_and_save(
+            trainer, run_seeds, hp, settings, out, name, network, score, extra, tags, mode="vmap"
+        )
+        scored, paths = trained.scores, trained.checkpoints
         done[name] = {
             "method": method,
             "samples": samples,
@@ -262,6 +260,7 @@ def run(
             "wall_time_s": time.perf_counter() - t0,
         }
         save()
+        discard_state(out, name)
 
     single_model, _ = cm.single_model()
     blank = zero_params(single_model)
@@ -377,16 +376,14 @@ def fisheries(out: Path, preset: dict, done: dict, run_seeds: list[int], save) -
     env, params = Fisheries(), multi_boat()
     obs0, _ = env.reset(jax.random.key(0), params)
     n, n_actions = params.n_boats, len(params.actions)
-    cfg = fisheries_f1.config_for(f1, f1["correction"], num_envs)
+    cfg = fm.config_for(f1, f1["correction"], num_envs)
     for name in todo:
         cell = FISHERIES_CELLS[name]
         t0 = time.perf_counter()
-        delta = fisheries_f1.delta_network(obs0, n, n_actions, cell.correction)
-        model = fisheries_f1.swept_correction(
-            fisheries_f1.per_boat_single_q(single_q), delta, single_params[0]
-        )
+        delta = fm.delta_network(obs0, n, n_actions, cell.correction)
+        model = fm.swept_correction(fm.per_boat_single_q(single_q), delta, single_params[0])
         trainer = dqn.make_train(cfg, cell.correction.train_env(env), model, params, eval_env=env)
-        hp = sweep.stack([fisheries_f1.correction_hparams(cell.lam, p) for p in single_params])
+        hp = sweep.stack([fm.correction_hparams(cell.lam, p) for p in single_params])
         result = run_sweep(
             trainer,
             run_seeds,
@@ -397,7 +394,7 @@ def fisheries(out: Path, preset: dict, done: dict, run_seeds: list[int], save) -
             resume_state=False,
             mode="vmap",
         )
-        _, _, scores = chosen_scores(result, trainer, params, "best", hp)
+        _, _, scores = fm.chosen_scores(result, trainer, params, "best", hp)
         done[f"fisheries_{name}"] = {
             "method": "max_sum_correction",
             "samples": f1["single"] + f1["correction"],

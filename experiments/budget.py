@@ -54,15 +54,13 @@ from experiments.common import (
     write_json,
 )
 from experiments.controller_values import controller_values  # noqa: E402
-from experiments.crosswalk import chosen_metrics  # noqa: E402
+from experiments.crosswalk_problem import chosen_metrics  # noqa: E402
 from experiments.training import (  # noqa: E402
     SELECT_HELP,
     SELECTIONS,
     check_select,
     chosen,
-    run_sweep,
-    save_policies,
-    with_selected,
+    train_and_save,
 )
 
 PRESETS = {
@@ -198,45 +196,35 @@ def run(
                 for i in range(len(seeds))
             ]
         )
-        t0 = time.perf_counter()
-        result = run_sweep(
+        _, network = cm.model(method, None if lo is None else lo[0], env)
+        if method == "single":  # no rescoring: the single networks act through max-min
+            score = lambda r: (*chosen(r, preset["select"]), None)
+        else:
+            score = lambda r: chosen_metrics(
+                r,
+                trainer,
+                cm.evaluation_params(method, env),
+                preset["select"],
+                preset["episodes"],
+                hp,
+                eval_seed=base_seed,
+            )
+        trained = train_and_save(
             trainer,
             seeds,
             hp,
             settings,
             out,
             f"budget_{method}_{total or budget}",
+            network,
+            score,
+            extra,
+            [f"seed{s}" for s in seeds],
             resume_state=False,
             mode="vmap",
             num_chunks=budget // preset["eval_every"],
         )
-        wall = time.perf_counter() - t0
-        _, network = cm.model(method, None if lo is None else lo[0], env)
-        episodes = preset["episodes"]
-        if method == "single":  # no rescoring: the single networks act through max-min
-            flat, selected = chosen(result, preset["select"])
-            scored = None
-        else:
-            flat, selected, scored = chosen_metrics(
-                result,
-                trainer,
-                cm.evaluation_params(method, env),
-                preset["select"],
-                episodes,
-                hp,
-                eval_seed=base_seed,
-            )
-        paths = save_policies(
-            result,
-            trainer,
-            settings,
-            out,
-            f"budget_{method}_{total or budget}",
-            network,
-            with_selected(extra, selected, len(seeds)),
-            [f"seed{s}" for s in seeds],
-            flat,
-        )
+        wall, paths, scored = trained.wall_time_s, trained.checkpoints, trained.scores
         return wall, [str(Path(p).relative_to(out)) for p in paths], scored
 
     def learned_record(scored, budget, wall, paths, **more):

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import math
 import time
 from pathlib import Path
 
@@ -36,11 +35,9 @@ import numpy as np
 from tqdm import tqdm
 
 from dcjax import distributed, dqn, presets, sweep
-from dcjax.evaluate import EvalResult, fixed_policy, make_evaluator, record_episode, switch_policy
-from dcjax.networks import mlp_qmodel
+from dcjax.evaluate import fixed_policy, make_evaluator, record_episode, switch_policy
 from envs_jax import crosswalk as cw
 from envs_jax import render
-from envs_jax.wrappers import KMarkov
 from experiments import plotting  # noqa: E402
 from experiments.common import (
     command,
@@ -53,16 +50,18 @@ from experiments.common import (
     use_all_cores,
     write_json,
 )
+from experiments.crosswalk_methods import load_q
+from experiments.crosswalk_problem import (
+    chosen_metrics,
+    crossing_metrics,
+    history_env,
+    network_for,
+)
 from experiments.training import (
     SELECTIONS,
     check_select,
-    chosen,
     discard_state,
-    rescore_rows,
-    run_hypers,
-    run_sweep,
-    save_policies,
-    with_selected,
+    train_and_save,
 )
 
 CONFIGS = {"train": cw.train, "eval": cw.evaluation}
@@ -83,22 +82,6 @@ def make_policy(name: str, params: cw.CrosswalkParams):
         if name == f"accel_{accel:g}":
             return fixed_policy(env.action_space(params), index)
     raise ValueError(f"unknown policy {name!r}: one of {policy_names(params)}")
-
-
-def time_to_cross(steps: float, params: cw.CrosswalkParams) -> float | None:
-    """Mean decision steps of the successful episodes in seconds; None (JSON null) if none."""
-    return None if math.isnan(steps) else steps * params.decision_period
-
-
-def crossing_metrics(result: EvalResult, params: cw.CrosswalkParams) -> dict:
-    """The paper's metrics: outcome rates (fractions) and the mean time to cross (seconds)."""
-    return {
-        "crash": result.rate("crash"),
-        "success": result.rate("success"),
-        "timeout": result.rate("timeout"),
-        "time_to_cross": time_to_cross(result.mean_length("success"), params),
-        "episodes": int(len(result.scores)),
-    }
 
 
 def baselines(episodes: int, out: Path, seed: int = 0, env_name: str = cw.DEFAULT_ENV) -> dict:
@@ -155,48 +138,6 @@ def print_table(payload: dict) -> None:
             )
 
 
-HISTORY = 4  # the paper's k-Markov approximation
-
-
-def history_env() -> KMarkov:
-    """The crosswalk seen through the last ``HISTORY`` observations, as the networks see it."""
-    return KMarkov(cw.Crosswalk(), HISTORY)
-
-
-@jax.jit
-def example_observation(params: cw.CrosswalkParams) -> jax.Array:
-    """The k-Markov input at the reset of key 0, the example the networks are built from.
-
-    Jitted, so each configuration's reset compiles once per process; run eagerly, its ~150
-    operations compiled one at a time (2.5 s in every process)."""
-    return history_env().reset(jax.random.key(0), params)[0]
-
-
-def network_for(params: cw.CrosswalkParams, hidden) -> tuple:
-    env = history_env()
-    obs = example_observation(params)
-    n_actions = len(params.accelerations)
-    network = {
-        "hidden": list(hidden),
-        "n_actions": n_actions,
-        "dueling": True,
-        "heads": [],
-        "obs_shape": list(obs.shape),
-        "history": HISTORY,
-    }
-    return env, mlp_qmodel(obs, n_actions, tuple(hidden), dueling=True), network
-
-
-def learned_metrics(metrics: dict, i: int, chunk: int, params: cw.CrosswalkParams) -> dict:
-    """The crossing metrics of run ``i`` at evaluation ``chunk`` of a training run."""
-    return {
-        "crash": float(metrics["eval_rate_crash"][i, chunk]),
-        "success": float(metrics["eval_rate_success"][i, chunk]),
-        "timeout": float(metrics["eval_rate_timeout"][i, chunk]),
-        "time_to_cross": time_to_cross(float(metrics["eval_length_success"][i, chunk]), params),
-    }
-
-
 @holds_out
 def single(
     seeds: int,
@@ -236,12 +177,19 @@ def single(
     trainer = dqn.make_train(config, env, qmodel, train_params, eval_params)
     hp = presets.CROSSWALK_HPARAMS["single"]
     run_seeds, hparams, settings = sweep.grid(hp, seeds)
-    t0 = time.perf_counter()
-    result = run_sweep(trainer, run_seeds, hparams, settings, out, "crosswalk_single")
-    wall = time.perf_counter() - t0
-    flat, selected, per_seed = chosen_metrics(
-        result, trainer, eval_params, select, config.eval_episodes
+    env_note = {"env": f"crosswalk single_pedestrian('train', {env_name!r}), k = 4"}
+    trained = train_and_save(
+        trainer,
+        run_seeds,
+        hparams,
+        settings,
+        out,
+        "crosswalk_single",
+        network,
+        lambda r: chosen_metrics(r, trainer, eval_params, select, config.eval_episodes),
+        env_note,
     )
+    result, per_seed, paths = trained.result, trained.scores, trained.checkpoints
     summary = {}
     for key in ("crash", "success", "timeout", "time_to_cross"):
         summary[key] = mean_stderr([m[key] for m in per_seed if m[key] is not None])
@@ -252,17 +200,6 @@ def single(
             for k in ("crash", "success", "timeout")
         },
     }
-    env_note = {"env": f"crosswalk single_pedestrian('train', {env_name!r}), k = 4"}
-    paths = save_policies(
-        result,
-        trainer,
-        settings,
-        out,
-        "crosswalk_single",
-        network,
-        with_selected(env_note, selected, seeds),
-        flat_params=flat,
-    )
     payload = {
         "per_seed": per_seed,
         "seeds": run_seeds,
@@ -286,63 +223,13 @@ def single(
                 "eps_end": hp.eps_end,
             },
             "network": network,
-            "wall_time_s": wall,
+            "wall_time_s": trained.wall_time_s,
             "machine": machine(),
         },
     }
     write_json(out / "single.json", payload)
     discard_state(out, "crosswalk_single")
     return payload
-
-
-def rescore(
-    trainer: dqn.Trainer,
-    flat: np.ndarray,
-    params: cw.CrosswalkParams,
-    episodes: int,
-    seed=0,
-    hypers: list | None = None,
-) -> list[dict]:
-    """Greedy crossing metrics of each row of ``flat`` (runs, P) on ``episodes`` episodes of
-    ``params`` from ``jax.random.key(seed)``: the episodes of ``evaluate --checkpoint``.
-    ``hypers``: each run's ``HParams.q`` (a correction's weight and frozen network), if any."""
-    results = rescore_rows(
-        trainer, history_env, params, episodes, params.max_steps, flat, hypers, seed
-    )
-    return [crossing_metrics(r, params) for r in results]
-
-
-def chosen_metrics(
-    result,
-    trainer: dqn.Trainer,
-    params: cw.CrosswalkParams,
-    select: str,
-    episodes: int,
-    hparams=None,
-    eval_seed: int = 0,
-):
-    """Each run's chosen network (``select``, ``experiments.training.SELECTIONS``): its flat
-    parameters (None for the last ones), where it was taken (None likewise) and its crossing
-    metrics on ``params``, its evaluation configuration. The last network is scored by its
-    final in-program evaluation; a best snapshot by ``episodes`` new episodes (those of
-    ``evaluate --checkpoint``), with the in-program metrics that chose it beside.
-    ``hparams``: the runs' stacked HParams, whose ``q`` a correction's network needs.
-    ``eval_seed``: the key of the new episodes (0: those of ``evaluate --checkpoint``)."""
-    runs = result.metrics["samples"].shape[0]
-    flat, selected = chosen(result, select)
-    if selected is None:
-        last = result.metrics["samples"].shape[1] - 1
-        return None, None, [learned_metrics(result.metrics, i, last, params) for i in range(runs)]
-    fresh = rescore(trainer, flat, params, episodes, eval_seed, run_hypers(hparams, runs))
-    metrics = [
-        {
-            **m,
-            "selected_at": s["samples"],
-            "in_program": learned_metrics(result.metrics, i, s["chunk"], params),
-        }
-        for i, (m, s) in enumerate(zip(fresh, selected, strict=True))
-    ]
-    return flat, selected, metrics
 
 
 def _seconds(value) -> str:
@@ -358,8 +245,6 @@ def evaluate_checkpoint(
 ) -> dict:
     """A saved network's crossing metrics on its problem's evaluation configuration, in the
     environment it was trained in unless ``env_name`` says otherwise."""
-    from experiments.crosswalk_methods import load_q
-
     saved = load_q(checkpoint, fuse, env_name)
     act = lambda key, obs, theta=None: jnp.argmax(saved.q(obs)).astype(jnp.int32)
     run = make_evaluator(history_env(), saved.params, act, episodes, saved.params.max_steps)
@@ -387,8 +272,6 @@ def render_episode(
         act = make_policy(policy, params)
         label = policy
     else:
-        from experiments.crosswalk_methods import load_q
-
         saved = load_q(checkpoint, fuse, env_name)
         params, env_name = saved.params, saved.env
         if config == "train":

@@ -40,7 +40,7 @@ from dcjax import policy_evaluation as pe
 from dcjax.evaluate import make_evaluator
 from dcjax.networks import QModel, mlp_qmodel
 from envs_jax import crosswalk as cw
-from experiments.crosswalk import (
+from experiments.crosswalk_problem import (
     HISTORY,
     crossing_metrics,
     example_observation,
@@ -83,16 +83,6 @@ PAPER_CORRECTION = CorrectionSettings()
 EARLIER_CORRECTION = CorrectionSettings(weight=0.1, delta_init="zero")
 OUTCOMES = ("crash", "success", "timeout")  # every episode ends in exactly one
 NUM_ENVS = 16
-TRAINED = (
-    "dqn",
-    "single",
-    "maxsum_correction",
-    "maxmin_correction",
-    "vdn",
-    "controller_qpi",
-    "controller_correction",
-)
-CORRECTIONS = ("maxsum_correction", "maxmin_correction", "controller_correction")
 LABELS = {
     "dqn": "DQN",
     "single": "single pedestrian",
@@ -155,6 +145,81 @@ def q_lo(fuse: str, fuse_slots: str = "all"):
     return value
 
 
+@dataclasses.dataclass(frozen=True)
+class Build:
+    """What a method's Q-model is built from (:data:`BUILDERS`)."""
+
+    params: cw.CrosswalkParams  # the training configuration of the full crosswalk
+    lo_example: Any  # a correction's frozen parameters (their structure), else None
+    correction: CorrectionSettings
+
+
+def _dqn(b: Build) -> tuple[QModel, dict]:
+    _, qmodel, network = network_for(b.params, presets.CROSSWALK_HIDDEN["dqn"])
+    return qmodel, network
+
+
+def _single(b: Build) -> tuple[QModel, dict]:
+    return single_model()
+
+
+def _correction(prior: str):
+    """A correction of ``prior`` ("maxsum", "maxmin" or "controller_qpi")."""
+
+    def build(b: Build) -> tuple[QModel, dict]:
+        if b.lo_example is None:
+            raise ValueError(
+                f"a correction of {prior} needs the frozen low-fidelity parameters (lo_example)"
+            )
+        hidden = presets.CROSSWALK_HIDDEN["correction"]
+        obs = example_observation(b.params)
+        zero = b.correction.delta_init == "zero"
+        n_actions = len(b.params.accelerations)
+        delta = mlp_qmodel(obs, n_actions, hidden, dueling=True, zero_head=zero)
+        if prior == "controller_qpi":
+            q_lo_fn, fusion = controller_q_lo(), {"prior": prior}
+        else:
+            fuse = FUSIONS[prior]
+            q_lo_fn = q_lo(fuse, b.correction.fuse_slots)
+            fusion = {"fuse": fuse, "fuse_slots": b.correction.fuse_slots}
+        weight = b.correction.weight
+        qmodel = corrections.corrected(q_lo_fn, delta, weight=weight, lo_params=b.lo_example)
+        network = {
+            "hidden": list(hidden),
+            "dueling": True,
+            "zero_head": zero,
+            "delta_init": b.correction.delta_init,
+            **fusion,
+            "weight": weight,
+            "history": HISTORY,
+        }
+        return qmodel, network
+
+    return build
+
+
+def _vdn(b: Build) -> tuple[QModel, dict]:
+    sub_obs = cw.decompose(example_observation(b.params))[0]
+    qmodel = vdn.vdn_entities(sub_obs, cw.decompose, len(b.params.accelerations))
+    return qmodel, {"hidden": list(vdn.VDN_HIDDEN), "dueling": False, "mix": "mean"}
+
+
+# Every crosswalk method that trains a network: its name -> how its Q-model is built. The
+# learner takes any of them alike; a new method is one entry here (and its label).
+BUILDERS = {
+    "dqn": _dqn,
+    "single": _single,
+    "maxsum_correction": _correction("maxsum"),
+    "maxmin_correction": _correction("maxmin"),
+    "vdn": _vdn,
+    # the controller's Q^pi has DQN's network, trained by policy evaluation
+    "controller_qpi": _dqn,
+    "controller_correction": _correction("controller_qpi"),
+}
+TRAINED = tuple(BUILDERS)
+CORRECTIONS = tuple(m for m in TRAINED if m.endswith("_correction"))
+
+
 def model(
     method: str,
     lo_example: Any = None,
@@ -164,42 +229,10 @@ def model(
     """The Q-model a method trains (on the full crosswalk unless ``single``) and its
     description. A correction needs one single network's parameters as ``lo_example`` (the
     structure each run's own frozen network will have in ``HParams.q``)."""
-    params = cw.train(env)
-    if method == "dqn":
-        _, qmodel, network = network_for(params, presets.CROSSWALK_HIDDEN["dqn"])
-    elif method == "single":
-        qmodel, network = single_model()
-    elif method == "controller_qpi":
-        _, qmodel, network = network_for(params, presets.CROSSWALK_HIDDEN["dqn"])
-    elif method in CORRECTIONS:
-        if lo_example is None:
-            raise ValueError(f"{method} needs the frozen low-fidelity parameters (lo_example)")
-        hidden = presets.CROSSWALK_HIDDEN["correction"]
-        obs = example_observation(params)
-        zero = correction.delta_init == "zero"
-        delta = mlp_qmodel(obs, len(params.accelerations), hidden, dueling=True, zero_head=zero)
-        if method == "controller_correction":
-            prior, fusion = controller_q_lo(), {"prior": "controller_qpi"}
-        else:
-            fuse = FUSIONS[method.removesuffix("_correction")]
-            prior = q_lo(fuse, correction.fuse_slots)
-            fusion = {"fuse": fuse, "fuse_slots": correction.fuse_slots}
-        qmodel = corrections.corrected(prior, delta, weight=correction.weight, lo_params=lo_example)
-        network = {
-            "hidden": list(hidden),
-            "dueling": True,
-            "zero_head": zero,
-            "delta_init": correction.delta_init,
-            **fusion,
-            "weight": correction.weight,
-            "history": HISTORY,
-        }
-    elif method == "vdn":
-        sub_obs = cw.decompose(example_observation(params))[0]
-        qmodel = vdn.vdn_entities(sub_obs, cw.decompose, len(params.accelerations))
-        network = {"hidden": list(vdn.VDN_HIDDEN), "dueling": False, "mix": "mean"}
-    else:
+    build = BUILDERS.get(method)
+    if build is None:
         raise ValueError(f"unknown method {method!r}: one of {TRAINED}")
+    qmodel, network = build(Build(cw.train(env), lo_example, correction))
     return qmodel, {**network, "method": method, "env": env}
 
 
@@ -297,7 +330,7 @@ def hparams(
 ) -> dqn.HParams:
     """The crosswalk hyperparameters (Adam 1e-4) with a given exploration schedule; ``lo``:
     the frozen single network a correction run corrects."""
-    q = None if lo is None else {"w": correction.weight, "lo": lo}
+    q = None if lo is None else corrections.Hyper(w=correction.weight, lo=lo)
     return dqn.HParams(lr=1e-4, exploration_fraction=fraction, eps_end=eps_end, q=q, **kw)
 
 
@@ -370,7 +403,7 @@ def load_q(path: Path | str, fuse: str | None = None, env: str | None = None) ->
     )
     qmodel, _ = model(method, lo, trained_in, recorded)
     params, _ = checkpoint.restore(path, jax.eval_shape(qmodel.init, jax.random.key(0)))
-    hyper = None if lo is None else {"w": network["weight"], "lo": lo}
+    hyper = None if lo is None else corrections.Hyper(w=network["weight"], lo=lo)
     q = jax.jit(lambda obs: qmodel.apply(params, obs, hyper))
     acts_in = cw.evaluation(env)
     if method == "single":

@@ -61,14 +61,12 @@ from experiments.common import (
     write_json,
 )
 from experiments.controller_values import controller_values  # noqa: E402
-from experiments.crosswalk import chosen_metrics, crossing_metrics  # noqa: E402
+from experiments.crosswalk_problem import chosen_metrics, crossing_metrics  # noqa: E402
 from experiments.training import (  # noqa: E402
     SELECT_HELP,
     SELECTIONS,
     check_select,
-    run_sweep,
-    save_policies,
-    with_selected,
+    train_and_save,
 )
 
 PRESETS = {
@@ -374,26 +372,32 @@ def run(
         hp = stacked_hparams(lo)
         if method in ahead:
             ahead[method].result()
-        t0 = time.perf_counter()
-        result = run_sweep(
-            trainer, seeds, hp, settings, out, f"pareto_{method}", resume_state=False, mode="vmap"
-        )
-        wall = time.perf_counter() - t0
         _, network = cm.model(method, None if lo is None else lo[0], env)
         eval_params = cm.evaluation_params(method, env)
-        flat, selected, scored = chosen_metrics(
-            result,
+        trained = train_and_save(
             trainer,
-            eval_params,
-            preset["select"],
-            preset["episodes"],
+            seeds,
             hp,
-            eval_seed=preset["base_seed"],
+            settings,
+            out,
+            f"pareto_{method}",
+            network,
+            lambda r: chosen_metrics(
+                r,
+                trainer,
+                eval_params,
+                preset["select"],
+                preset["episodes"],
+                hp,
+                eval_seed=preset["base_seed"],
+            ),
+            extra,
+            tags,
+            resume_state=False,
+            mode="vmap",
         )
-        extra = with_selected(extra, selected, len(seeds))
-        paths = save_policies(
-            result, trainer, settings, out, f"pareto_{method}", network, extra, tags, flat
-        )
+        result, scored, paths = trained.result, trained.scores, trained.checkpoints
+        wall = trained.wall_time_s
         runs = [
             {
                 "method": method,

@@ -38,8 +38,8 @@ from tqdm import tqdm
 
 from dcjax import distributed, dqn, planning, presets, sweep
 from dcjax.evaluate import fixed_or_random_policy, make_evaluator
-from dcjax.networks import mlp_qmodel
 from envs_jax.fisheries import Fisheries, multi_boat, single_boat
+from experiments import fisheries_f1
 from experiments.common import (
     command,
     holds_out,
@@ -52,17 +52,13 @@ from experiments.common import (
     use_all_cores,
     write_json,
 )
+from experiments.fisheries_methods import chosen_scores, single_boat_network
 from experiments.training import (
     SELECT_HELP,
     SELECTIONS,
     check_select,
-    chosen,
     discard_state,
-    rescore_rows,
-    run_hypers,
-    run_sweep,
-    save_policies,
-    with_selected,
+    train_and_save,
 )
 
 PAPER_SCORES = {  # the paper's bar chart (10 boats, 100 episodes)
@@ -162,44 +158,6 @@ def local_optimum(grid: int = 2000) -> float:
     return float(model.interpolate(values, float(params.initial_population)))
 
 
-def single_boat_network(params):
-    obs, _ = Fisheries().reset(jax.random.key(0), params)
-    # Dueling, one hidden layer of 16; output (1 boat, 4 local actions).
-    network = {
-        "hidden": list(presets.FISHERIES_HIDDEN),
-        "n_actions": len(params.actions),
-        "dueling": True,
-        "heads": [1],
-        "obs_shape": list(obs.shape),
-    }
-    qmodel = mlp_qmodel(
-        obs, len(params.actions), presets.FISHERIES_HIDDEN, dueling=True, heads=(1,)
-    )
-    return qmodel, network
-
-
-def rescore(trainer: dqn.Trainer, params, flat: np.ndarray, hypers: list | None = None):
-    """The greedy score of each row of ``flat`` (runs, P) on the trainer's number of evaluation
-    episodes of ``params`` from ``jax.random.key(0)``, new episodes for a chosen snapshot.
-    ``hypers``: each run's ``HParams.q`` (a correction's frozen prior and lambda), if any."""
-    config = trainer.config
-    results = rescore_rows(
-        trainer, Fisheries, params, config.eval_episodes, config.eval_max_steps, flat, hypers
-    )
-    return np.array([r.mean for r in results])
-
-
-def chosen_scores(result, trainer: dqn.Trainer, params, select: str, hparams=None):
-    """Each run's chosen network (``select``, ``experiments.training.SELECTIONS``): its flat
-    parameters and where it was taken (None, None for the last ones), and its score: the final
-    in-program evaluation for the last network, new episodes for a best snapshot
-    (:func:`rescore`). ``hparams``: the runs' stacked HParams (a correction's ``q``)."""
-    flat, selected = chosen(result, select)
-    if selected is None:
-        return None, None, result.final("eval_score")
-    return flat, selected, rescore(trainer, params, flat, run_hypers(hparams, len(selected)))
-
-
 @holds_out
 def single(
     seeds: int,
@@ -228,11 +186,20 @@ def single(
     trainer = dqn.make_train(config, Fisheries(), qmodel, params)
     lrs = lrs or [presets.FISHERIES_HPARAMS.lr]
     run_seeds, hparams, settings = sweep.grid(presets.FISHERIES_HPARAMS, seeds, lr=lrs)
-    t0 = time.perf_counter()
-    result = run_sweep(trainer, run_seeds, hparams, settings, out, "fisheries_single")
-    wall = time.perf_counter() - t0
+    trained = train_and_save(
+        trainer,
+        run_seeds,
+        hparams,
+        settings,
+        out,
+        "fisheries_single",
+        network,
+        lambda r: chosen_scores(r, trainer, params, select),
+        {"env": "fisheries single_boat()"},
+    )
+    result, selected, scores = trained.result, trained.selected, trained.scores
+    paths, wall = trained.checkpoints, trained.wall_time_s
     optimum = local_optimum()
-    flat, selected, scores = chosen_scores(result, trainer, params, select)
     by_lr = {}
     for lr in lrs:
         rows = [i for i, s in enumerate(settings) if s["lr"] == lr]
@@ -248,17 +215,6 @@ def single(
             by_lr[f"{lr:g}"]["selected_at"] = [selected[i]["samples"] for i in rows]
             by_lr[f"{lr:g}"]["in_program_scores"] = [selected[i]["score"] for i in rows]
     best = max(by_lr, key=lambda k: by_lr[k]["mean"])
-    env_note = {"env": "fisheries single_boat()"}
-    paths = save_policies(
-        result,
-        trainer,
-        settings,
-        out,
-        "fisheries_single",
-        network,
-        with_selected(env_note, selected, len(settings)),
-        flat_params=flat,
-    )
     payload = {
         **by_lr[best],
         "lr": float(best),
@@ -364,13 +320,11 @@ def main(argv=None) -> None:
     distributed.add_arguments(parser)
     args = parser.parse_args(argv)
     if args.command == "regularization":
-        from experiments.fisheries_f1 import LAMBDAS, select_regularization
-
         try:
-            payload = select_regularization(
+            payload = fisheries_f1.select_regularization(
                 args.out,
                 "quick" if args.quick else "full",
-                lambdas=tuple(args.lambdas or LAMBDAS),
+                lambdas=tuple(args.lambdas or fisheries_f1.LAMBDAS),
                 select=args.select,
             )
         except ValueError as err:  # invalid lambdas, checked before anything is compiled
@@ -383,14 +337,12 @@ def main(argv=None) -> None:
         print(f"best lambda {payload['best_lambda']:g} (in use: {payload['in_use']:g})")
         print(f"wrote {args.out / 'fisheries_regularization.json'}")
     if args.command == "figure":
-        from experiments.fisheries_f1 import ORDER, figure
-
         t0 = time.perf_counter()
-        payload = figure(args.out, args.quick, args.seeds, select=args.select)
+        payload = fisheries_f1.figure(args.out, args.quick, args.seeds, select=args.select)
         methods, paper = payload["methods"], payload["paper"]
         optimum = payload["references"]["dp_stationary"]
         print(f"{'method':<20}{'mean':>8}{'stderr':>8}{'paper':>8}{'% of DP':>9}")
-        for name in ORDER:
+        for name in fisheries_f1.ORDER:
             m = methods[name]
             p = paper.get(name)
             print(

@@ -8,7 +8,7 @@ score, the sum over seasons of the mean individual reward):
   problem with 100k samples); no training on the 10-boat problem;
 * max-sum with correction: per-boat corrections ``Q_single(s_i, a_i) + delta_i(s, a_i)`` on the
   frozen single network of the same seed, 60k more samples, trained on the global reward (the
-  sum over boats, decomposed DQN's signal; :class:`CorrectionSettings` has the other levels)
+  sum over boats, decomposed DQN's signal; :class:`fm.CorrectionSettings` has the other levels)
   with randomly initialised output layers; as the paper (no regulariser) and with
   ``lambda * mean(delta^2)``, lambda = ``REGULARIZATION`` (chosen on held-out seeds by
   ``select_regularization``);
@@ -41,11 +41,12 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from dcjax import corrections, dqn, fusion, parallel, planning, presets, sweep, vdn  # noqa: E402
+from dcjax import corrections, dqn, fusion, parallel, planning, presets, sweep  # noqa: E402
 from dcjax.evaluate import fixed_or_random_policy, make_evaluator, switch_policy  # noqa: E402
-from dcjax.networks import per_agent_qmodel, zero_params  # noqa: E402
+from dcjax.networks import zero_params  # noqa: E402
 from envs_jax.fisheries import Fisheries, multi_boat, single_boat  # noqa: E402
-from envs_jax.wrappers import GlobalReward, TruncationAsTermination  # noqa: E402
+from envs_jax.wrappers import GlobalReward  # noqa: E402
+from experiments import fisheries_methods as fm  # noqa: E402
 from experiments import plotting  # noqa: E402
 from experiments.common import (
     holds_out,
@@ -55,13 +56,12 @@ from experiments.common import (
     shifted_seeds,
     write_json,
 )
-from experiments.fisheries import chosen_scores  # noqa: E402
 from experiments.training import (  # noqa: E402
     check_select,
     discard_state,
+    pick_and_save,
     run_sweep,
-    save_policies,
-    with_selected,
+    train_and_save,
 )
 
 PAPER = {
@@ -122,37 +122,6 @@ CORRECTIONS = {
 }
 
 
-@dataclasses.dataclass(frozen=True)
-class CorrectionSettings:
-    """How the per-boat corrections are trained.
-
-    ``reward``: ``"global_sum"`` (every boat on the sum of the individual rewards, decomposed
-    DQN's signal: "a decomposed version of Algorithm 1"), ``"global_mean"`` (the same on one
-    boat's scale, Q_single's) or ``"individual"`` (boat i on its own reward, this project's
-    earlier choice). ``delta_init``: ``"random"`` (the paper) or ``"zero"`` (output layers at
-    zero: training starts at the max-sum policy).
-    """
-
-    reward: str = "global_sum"
-    delta_init: str = "random"
-
-    def __post_init__(self):
-        if self.reward not in REWARDS:
-            raise ValueError(f"invalid reward={self.reward!r}: one of {sorted(REWARDS)}")
-        if self.delta_init not in ("random", "zero"):
-            raise ValueError(f"invalid delta_init={self.delta_init!r}: 'random' or 'zero'")
-
-    def train_env(self, env):
-        """The environment the corrections learn in (their evaluation is on ``env``)."""
-        reduce = REWARDS[self.reward]
-        return env if reduce is None else GlobalReward(env, reduce)
-
-
-REWARDS = {"global_sum": "sum", "global_mean": "mean", "individual": None}
-PAPER_CORRECTION = CorrectionSettings()
-EARLIER_CORRECTION = CorrectionSettings(reward="individual", delta_init="zero")
-
-
 def _summary(scores, samples, wall, optimum) -> dict:
     scores = np.asarray(scores, float)
     return {
@@ -162,42 +131,6 @@ def _summary(scores, samples, wall, optimum) -> dict:
         "wall_time_s": wall,
         "percent_of_stationary_optimum": (100 * scores / optimum).tolist(),
     }
-
-
-def local_values(obs: jax.Array) -> jax.Array:
-    """Each boat's own region as the single-boat observation: (10,) -> (10, 1)."""
-    return obs[:, None]
-
-
-def time_aware_local_values(obs: jax.Array) -> jax.Array:
-    """With the season observed: each boat's region and the season, (11,) -> (10, 2)."""
-    n = obs.shape[0] - 1
-    return jnp.stack([obs[:n], jnp.full((n,), obs[n])], axis=1)
-
-
-def time_aware_env():
-    """The fisheries as the time-aware learners see them: once the season is in the
-    observation, the horizon is part of the state, so it ends the episode as a termination
-    (no bootstrapping past the last season), unlike the stationary learners' truncation."""
-    return TruncationAsTermination(Fisheries())
-
-
-def single_network(local):
-    """The single-boat Q-model of the local problem (experiments.fisheries)."""
-    from experiments.fisheries import single_boat_network
-
-    return single_boat_network(local)[0]
-
-
-def config_for(preset: dict, samples: int, num_envs: int) -> dqn.DQNConfig:
-    """The fisheries learner of a preset for a run of ``samples``: its evaluation cadence and
-    whether its runs keep their best snapshot (``preset["select"]``, else the last network)."""
-    return presets.fisheries_config(
-        samples,
-        num_envs=num_envs,
-        eval_every=preset["eval_every"],
-        keep_best=preset.get("select", "final") == "best",
-    )
 
 
 def single_networks(
@@ -213,62 +146,29 @@ def single_networks(
     the local problem, params per seed, wall time). ``time_aware``: the season in the
     observation and the horizon a termination (:func:`time_aware_env`)."""
     local = single_boat(time_aware=time_aware)
-    single_q = single_network(local)
+    single_q = fm.q_model("single_boat", fm.Build(multi_boat(time_aware=time_aware)))
     trainer = dqn.make_train(
-        config_for(preset, preset["single"], num_envs),
-        time_aware_env() if time_aware else Fisheries(),
+        fm.config_for(preset, preset["single"], num_envs),
+        fm.time_aware_env() if time_aware else Fisheries(),
         single_q,
         local,
         eval_env=Fisheries(),
     )
     hp = sweep.stack([presets.FISHERIES_HPARAMS] * len(seeds))
     settings = [{"seed": s} for s in seeds]
-    t0 = time.perf_counter()
-    res = run_sweep(trainer, seeds, hp, settings, out, name)
-    wall = time.perf_counter() - t0
     network = {
         "method": "single_boat",
         "hidden": list(presets.FISHERIES_HIDDEN),
         "time_aware": time_aware,
     }
-    flat, selected, scores = chosen_scores(res, trainer, local, preset.get("select", "final"))
-    extra = with_selected(None, selected, len(seeds))
-    save_policies(res, trainer, settings, out, name, network, extra, flat_params=flat)
+    select = preset.get("select", "final")
+    score = lambda r: fm.chosen_scores(r, trainer, local, select)
+    trained = train_and_save(trainer, seeds, hp, settings, out, name, network, score)
     discard_state(out, name)
-    flat = np.asarray(res.state.params if flat is None else flat)
+    flat = trained.flat
+    flat = np.asarray(trained.result.state.params if flat is None else flat)
     params = [trainer.unravel(jnp.asarray(f)) for f in flat]
-    return single_q, scores, params, wall
-
-
-def per_boat_single_q(single_q):
-    """``(obs, lo) -> (10, 4)``: every boat's single-boat values on its own region."""
-
-    def q(obs, lo):
-        return corrections.per_agent_q_lo(lambda x: single_q.apply(lo, x, None), local_values)(obs)
-
-    return q
-
-
-def delta_network(obs0, n: int, n_actions: int, correction: CorrectionSettings):
-    """The per-boat correction networks ``delta_i(s, .)`` (the full state in, 4 values out)."""
-    zero = correction.delta_init == "zero"
-    return per_agent_qmodel(obs0, n, n_actions, presets.FISHERIES_HIDDEN, zero_head=zero)
-
-
-def swept_correction(q_lo, delta_net, lo_example=None):
-    """Per-boat corrections ``Q_lo(s_i, a_i) + delta_i(s, a_i)`` (w = 1) with the regulariser
-    ``lambda * mean(delta^2)``, whose lambda is each run's own (``correction_hparams``; the 1.0
-    here only switches the penalty on). With ``lo_example`` (the structure of each run's
-    ``hyper["lo"]``), ``q_lo(obs, lo)`` takes per-run parameters: each run corrects its own
-    frozen single network, or its own prior of ``corrections.switch_q_lo``."""
-    return corrections.corrected(q_lo, delta_net, 1.0, regularization=1.0, lo_params=lo_example)
-
-
-def correction_hparams(lam: float, lo=None) -> dqn.HParams:
-    """Hyperparameters of a correction built with a regulariser: w = 1, its own lambda (0 turns
-    the penalty off), and the frozen single network ``lo`` where it corrects one."""
-    q = {"w": 1.0, "lam": lam, **({"lo": lo} if lo is not None else {})}
-    return presets.FISHERIES_HPARAMS.replace(q=q)
+    return single_q, trained.scores, params, trained.wall_time_s
 
 
 @holds_out
@@ -278,7 +178,7 @@ def figure(
     seeds: int | None = None,
     preset_name: str | None = None,
     select: str = "best",
-    correction: CorrectionSettings = PAPER_CORRECTION,
+    correction: fm.CorrectionSettings = fm.PAPER_CORRECTION,
     base_seed: int = 0,
     extensions: bool = True,
 ) -> dict:
@@ -307,8 +207,6 @@ def figure(
         if old.get("settings", {}).get("preset") == preset:
             results = old["methods"]  # resume: keep finished methods
     env, params = Fisheries(), multi_boat()
-    n, n_actions = params.n_boats, len(params.actions)
-    obs0, _ = env.reset(jax.random.key(0), params)
     run_seeds = shifted_seeds(base_seed, preset["seeds"])
     key = jax.random.fold_in(jax.random.key(2026), base_seed)
     if set(run_seeds) & set(SELECTION_SEEDS):
@@ -345,25 +243,18 @@ def figure(
     }
     optimum = refs["dp_stationary"]
 
-    local = single_boat()
-    single_q = single_network(local)
-    q_single_per_boat = per_boat_single_q(single_q)
+    build = fm.Build(params, correction, grid)
+    single_q = fm.q_model("single_boat", build)
+    q_single_per_boat = fm.per_boat_single_q(single_q)
     blank = zero_params(single_q)  # where a run or policy has no single network
 
     # -- the learned methods on the 10-boat problem: three programs -------------------------
-    # Per-boat networks on the full state: decomposed DQN's Q, and the corrections' delta.
-    per_boat = per_agent_qmodel(obs0, n, n_actions, presets.FISHERIES_HIDDEN)
-    delta_net = delta_network(obs0, n, n_actions, correction)
-    correction_cfg = config_for(preset, preset["correction"], num_envs)
-    dqn_cfg = config_for(preset, preset["dqn"], num_envs)
+    correction_cfg = fm.config_for(preset, preset["correction"], num_envs)
+    dqn_cfg = fm.config_for(preset, preset["dqn"], num_envs)
     # The corrections: of each seed's own frozen single network (max-sum prior) and of the DP
     # Q-table of the local problem (model-based prior), each without and with the
     # regulariser; one program, as the prior and lambda are hyperparameters.
-    model1 = planning.build(local, grid)
-    q_table = planning.q_table_fn(model1, planning.solve_stationary(model1).q)
-    dp_prior = corrections.per_agent_q_lo(q_table, local_values)
-    priors = corrections.switch_q_lo(q_single_per_boat, lambda obs, _: dp_prior(obs))
-    corrected = swept_correction(priors, delta_net, {"prior": jnp.int32(0), "params": blank})
+    corrected = fm.q_model("corrections", build)
 
     def correction_variants(single_params):
         """[(name, HParams per seed, samples, extra wall time)]; ``single_params`` None: blanks
@@ -373,7 +264,7 @@ def figure(
             (
                 name,
                 [
-                    correction_hparams(lam, {"prior": jnp.int32(prior), "params": p})
+                    fm.correction_hparams(lam, corrections.PriorChoice(jnp.int32(prior), p))
                     for p in (nets if prior == 0 else [blank] * len(run_seeds))
                 ],
                 preset["correction"] + (preset["single"] if prior == 0 else 0),
@@ -383,7 +274,6 @@ def figure(
         ]
 
     hp_plain = [presets.FISHERIES_HPARAMS] * len(run_seeds)
-    boats_vdn = vdn.vdn_agents(jnp.zeros(1), local_values, n_actions, presets.FISHERIES_HIDDEN)
     single_wall = 0.0
     programs = {  # name -> (trainer, variants(single params))
         "corrections": (
@@ -393,11 +283,17 @@ def figure(
             correction_variants,
         ),
         "decomposed_dqn": (
-            dqn.make_train(dqn_cfg, GlobalReward(env), per_boat, params, eval_env=env),
+            dqn.make_train(
+                dqn_cfg,
+                GlobalReward(env),
+                fm.q_model("decomposed_dqn", build),
+                params,
+                eval_env=env,
+            ),
             lambda _: [("decomposed_dqn", hp_plain, preset["dqn"], 0.0)],
         ),
         "vdn": (
-            dqn.make_train(dqn_cfg, env, boats_vdn, params),
+            dqn.make_train(dqn_cfg, env, fm.q_model("vdn", build), params),
             lambda _: [("vdn", hp_plain, preset["dqn"], 0.0)],
         ),
     }
@@ -439,14 +335,18 @@ def figure(
         wall = (time.perf_counter() - t0) / len(pending)
         for j, (method, _, samples, extra_wall) in enumerate(pending):
             part = res.select(list(range(j * len(run_seeds), (j + 1) * len(run_seeds))))
-            network = {"method": method, "hidden": list(presets.FISHERIES_HIDDEN), "boats": n}
+            network = {
+                "method": method,
+                "hidden": list(presets.FISHERIES_HIDDEN),
+                "boats": params.n_boats,
+            }
             rows = slice(j * len(run_seeds), (j + 1) * len(run_seeds))
             hp_part = jax.tree.map(lambda x, rows=rows: x[rows], hp)
-            flat, selected, scores = chosen_scores(part, trainer, params, preset["select"], hp_part)
-            extra = with_selected(None, selected, len(run_seeds))
-            save_policies(
-                part, trainer, settings, out, f"f1_{method}", network, extra, flat_params=flat
+            score = lambda r, hp_part=hp_part: fm.chosen_scores(
+                r, trainer, params, preset["select"], hp_part
             )
+            trained = pick_and_save(part, trainer, settings, out, f"f1_{method}", network, score)
+            selected, scores = trained.selected, trained.scores
             results[method] = _summary(scores, samples, extra_wall + wall, optimum)
             if selected is not None:
                 results[method]["selected_at"] = [s["samples"] for s in selected]
@@ -518,18 +418,16 @@ def time_aware(out, preset, results, run_seeds, num_envs, key, refs, correction,
     stationary methods; results under ``ta_*``."""
     if all(m in results for m in TIME_AWARE):
         return
-    env, learn_env = Fisheries(), time_aware_env()
+    env, learn_env = Fisheries(), fm.time_aware_env()
     params = multi_boat(time_aware=True)
-    obs0, _ = env.reset(jax.random.key(0), params)
-    n, n_actions = params.n_boats, len(params.actions)
+    build = fm.Build(params, correction)
+    n = params.n_boats
     optimum = refs["dp_time_aware"]
     single_q, _, single_params, single_wall = single_networks(
         preset, num_envs, run_seeds, out, "f1_ta_single", time_aware=True
     )
 
-    def per_boat(obs, lo):
-        local = lambda x: single_q.apply(lo, x, None)  # noqa: E731
-        return corrections.per_agent_q_lo(local, time_aware_local_values)(obs)
+    per_boat = fm.per_boat_single_q(single_q, fm.time_aware_local_values)
 
     if "ta_max_sum" not in results:
         t0 = time.perf_counter()
@@ -539,20 +437,20 @@ def time_aware(out, preset, results, run_seeds, num_envs, key, refs, correction,
         wall = single_wall + time.perf_counter() - t0
         results["ta_max_sum"] = _time_aware_summary(scores, preset["single"], wall, optimum)
         save(refs)
-    delta = delta_network(obs0, n, n_actions, correction)
-    corrected = corrections.corrected(per_boat, delta, 1.0, lo_params=single_params[0])
-    dqn_cfg = config_for(preset, preset["dqn"], num_envs)
-    local_example = jnp.zeros(2)
+    dqn_cfg = fm.config_for(preset, preset["dqn"], num_envs)
     learners = {  # name -> (trainer, HParams per seed, samples, extra wall time)
         "ta_max_sum_correction": (
             dqn.make_train(
-                config_for(preset, preset["correction"], num_envs),
+                fm.config_for(preset, preset["correction"], num_envs),
                 correction.train_env(learn_env),
-                corrected,
+                fm.q_model("max_sum_correction", build),
                 params,
                 eval_env=env,
             ),
-            [presets.FISHERIES_HPARAMS.replace(q={"w": 1.0, "lo": p}) for p in single_params],
+            [
+                presets.FISHERIES_HPARAMS.replace(q=corrections.Hyper(w=1.0, lo=p))
+                for p in single_params
+            ],
             preset["single"] + preset["correction"],
             single_wall,
         ),
@@ -560,7 +458,7 @@ def time_aware(out, preset, results, run_seeds, num_envs, key, refs, correction,
             dqn.make_train(
                 dqn_cfg,
                 GlobalReward(learn_env),
-                per_agent_qmodel(obs0, n, n_actions, presets.FISHERIES_HIDDEN),
+                fm.q_model("decomposed_dqn", build),
                 params,
                 eval_env=env,
             ),
@@ -572,9 +470,7 @@ def time_aware(out, preset, results, run_seeds, num_envs, key, refs, correction,
             dqn.make_train(
                 dqn_cfg,
                 learn_env,
-                vdn.vdn_agents(
-                    local_example, time_aware_local_values, n_actions, presets.FISHERIES_HIDDEN
-                ),
+                fm.q_model("vdn", build),
                 params,
                 eval_env=env,
             ),
@@ -586,18 +482,19 @@ def time_aware(out, preset, results, run_seeds, num_envs, key, refs, correction,
     for name, (trainer, hps, samples, extra_wall) in learners.items():
         if name in results:
             continue
-        t0 = time.perf_counter()
         hp = sweep.stack(hps)
         settings = [{"seed": s} for s in run_seeds]
-        res = run_sweep(trainer, run_seeds, hp, settings, out, f"f1_{name}", mode="vmap")
-        wall = time.perf_counter() - t0
-        flat, selected, scores = chosen_scores(res, trainer, params, preset["select"], hp)
         network = {"method": name, "hidden": list(presets.FISHERIES_HIDDEN), "boats": n}
-        extra = with_selected(None, selected, len(run_seeds))
-        save_policies(res, trainer, settings, out, f"f1_{name}", network, extra, flat_params=flat)
-        discard_state(out, f"f1_{name}")
-        results[name] = _time_aware_summary(scores, samples, extra_wall + wall, optimum)
+        score = lambda r, trainer=trainer, hp=hp: fm.chosen_scores(
+            r, trainer, params, preset["select"], hp
+        )
+        trained = train_and_save(
+            trainer, run_seeds, hp, settings, out, f"f1_{name}", network, score, mode="vmap"
+        )
+        wall = trained.wall_time_s
+        results[name] = _time_aware_summary(trained.scores, samples, extra_wall + wall, optimum)
         save(refs)
+        discard_state(out, f"f1_{name}")
 
 
 def _time_aware_summary(scores, samples, wall, optimum) -> dict:
@@ -613,7 +510,7 @@ def select_regularization(
     seeds: tuple[int, ...] = SELECTION_SEEDS,
     lambdas: tuple[float, ...] = LAMBDAS,
     select: str = "best",
-    correction: CorrectionSettings = PAPER_CORRECTION,
+    correction: fm.CorrectionSettings = fm.PAPER_CORRECTION,
 ) -> dict:
     """Choose lambda of the regularised max-sum correction on held-out seeds.
 
@@ -639,13 +536,13 @@ def select_regularization(
     single_q, _, single_params, _ = single_networks(preset, num_envs, seeds, out, "lambda_single")
     env, params = Fisheries(), multi_boat()
     obs0, _ = env.reset(jax.random.key(0), params)
-    delta_net = delta_network(obs0, params.n_boats, len(params.actions), correction)
-    corrected = swept_correction(per_boat_single_q(single_q), delta_net, single_params[0])
+    delta_net = fm.delta_network(obs0, params.n_boats, len(params.actions), correction)
+    corrected = fm.swept_correction(fm.per_boat_single_q(single_q), delta_net, single_params[0])
     every = {"final": {"eval_every": preset["correction"]}, "best": {}}[select]
-    cfg = config_for({**preset, **every}, preset["correction"], num_envs)
+    cfg = fm.config_for({**preset, **every}, preset["correction"], num_envs)
     trainer = dqn.make_train(cfg, correction.train_env(env), corrected, params, eval_env=env)
     runs = [(lam, i) for lam in lambdas for i in range(len(seeds))]
-    hp = sweep.stack([correction_hparams(lam, single_params[i]) for lam, i in runs])
+    hp = sweep.stack([fm.correction_hparams(lam, single_params[i]) for lam, i in runs])
     settings = [{"lam": lam, "seed": seeds[i]} for lam, i in runs]
     # No state checkpoints: 30 replay buffers would be gigabytes; a rerun repeats this sweep.
     res = run_sweep(
@@ -658,7 +555,7 @@ def select_regularization(
         resume_state=False,
         mode="vmap",
     )
-    _, _, scores = chosen_scores(res, trainer, params, select, hp)
+    _, _, scores = fm.chosen_scores(res, trainer, params, select, hp)
     by_lambda = {}
     for lam in lambdas:
         picked = [float(scores[j]) for j, (lam_j, _) in enumerate(runs) if lam_j == lam]

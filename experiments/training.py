@@ -5,7 +5,10 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import jax
 import numpy as np
@@ -153,6 +156,67 @@ def save_policies(
         checkpoint.save(path, params, config)
         paths.append(str(path))
     return paths
+
+
+# A sweep result -> each run's kept network as flat parameters (runs, P) or None for the
+# last ones, where each was taken (None likewise), and each run's score: a command's
+# ``chosen_metrics`` (crosswalk) or ``chosen_scores`` (fisheries) bound to its evaluation.
+Scorer = Callable[[sweep.SweepResult], tuple[np.ndarray | None, list | None, Any]]
+
+
+@dataclasses.dataclass(frozen=True)
+class Trained:
+    """A sweep whose chosen networks are scored and saved (:func:`train_and_save`)."""
+
+    result: sweep.SweepResult
+    flat: np.ndarray | None  # the kept networks (runs, P); None: the last ones
+    selected: list[dict] | None  # where each kept snapshot was taken; None: the last ones
+    scores: Any  # the scorer's, per run
+    checkpoints: list[str]  # each run's saved network
+    wall_time_s: float = 0.0  # the training's
+
+
+def pick_and_save(
+    result: sweep.SweepResult,
+    trainer: Trainer,
+    settings: list[dict],
+    out: Path,
+    name: str,
+    network: dict,
+    score: Scorer,
+    extra: dict | list[dict] | None = None,
+    tags: list[str] | None = None,
+    wall_time_s: float = 0.0,
+) -> Trained:
+    """Each run's network chosen and scored by ``score``, saved (:func:`save_policies`) with
+    where it was taken in its config."""
+    flat, selected, scores = score(result)
+    extra = with_selected(extra, selected, len(settings))
+    paths = save_policies(result, trainer, settings, out, name, network, extra, tags, flat)
+    return Trained(result, flat, selected, scores, paths, wall_time_s)
+
+
+def train_and_save(
+    trainer: Trainer,
+    seeds: list[int],
+    hparams: HParams,
+    settings: list[dict],
+    out: Path,
+    name: str,
+    network: dict,
+    score: Scorer,
+    extra: dict | list[dict] | None = None,
+    tags: list[str] | None = None,
+    **options,
+) -> Trained:
+    """Train the sweep (:func:`run_sweep`, with its ``options``), then :func:`pick_and_save`.
+
+    The sweep's state file stays: the caller removes it (:func:`discard_state`) once it has
+    recorded the results, so that a command killed before then resumes without retraining."""
+    t0 = time.perf_counter()
+    result = run_sweep(trainer, seeds, hparams, settings, out, name, **options)
+    wall = time.perf_counter() - t0
+    return pick_and_save(result, trainer, settings, out, name, network, score, extra, tags, wall)
 
 
 def best_snapshots(result: sweep.SweepResult) -> tuple[np.ndarray, list[dict]]:

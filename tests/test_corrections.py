@@ -93,11 +93,11 @@ def test_the_correction_trains_delta_only():
     square = float(jnp.mean(delta.apply(params, obs) ** 2))
     assert float(reg.penalty(params, obs, None)) == pytest.approx(0.5 * square, rel=1e-6)
     # lambda is a hyperparameter like w: each run of a sweep scales the penalty by its own.
-    assert reg.hyper == {"w": 1.0, "lam": 0.5}
-    assert float(reg.penalty(params, obs, {"w": 1.0, "lam": 0.25})) == pytest.approx(
+    assert reg.hyper == corrections.Hyper(w=1.0, lam=0.5)
+    assert float(reg.penalty(params, obs, corrections.Hyper(lam=0.25))) == pytest.approx(
         0.25 * square, rel=1e-6
     )
-    assert float(reg.penalty(params, obs, {"w": 1.0, "lam": 0.0})) == 0.0
+    assert float(reg.penalty(params, obs, corrections.Hyper(lam=0.0))) == 0.0
     assert corrections.corrected(corrections.zero_q_lo((2,)), delta).penalty is None
     with pytest.raises(ValueError, match="regularization="):
         corrections.corrected(corrections.zero_q_lo((2,)), delta, regularization=float("nan"))
@@ -109,7 +109,9 @@ def test_switch_q_lo_picks_each_runs_prior_in_one_program():
     table = lambda obs, _: jnp.array([obs[0], -obs[1]])  # a prior without parameters
     priors = corrections.switch_q_lo(lambda obs, p: lo_net.apply(p, obs), table)
     delta = mlp_qmodel(jnp.zeros(3), 2, (5,))
-    model = corrections.corrected(priors, delta, 0.5, lo_params={"prior": 0, "params": lo_params})
+    model = corrections.corrected(
+        priors, delta, 0.5, lo_params=corrections.PriorChoice(0, lo_params)
+    )
     params = model.init(jax.random.key(1))
     obs = jnp.array([0.3, -0.2, 0.5])
     d = delta.apply(params, obs)
@@ -118,16 +120,20 @@ def test_switch_q_lo_picks_each_runs_prior_in_one_program():
     # vmapped runs of one program each use their own prior.
     hp = sweep.stack(
         [
-            dqn.HParams(q={"w": 0.5, "lo": {"prior": jnp.int32(i), "params": lo_params}})
+            dqn.HParams(
+                q=corrections.Hyper(0.5, lo=corrections.PriorChoice(jnp.int32(i), lo_params))
+            )
             for i in (0, 1, 0)
         ]
     )
-    assert hp.q["lo"]["prior"].dtype == jnp.int32
+    assert hp.q.lo.prior.dtype == jnp.int32
     got = jax.jit(jax.vmap(lambda h: model.apply(params, obs, h)))(hp.q)
     for run, prior in enumerate((0, 1, 0)):
         np.testing.assert_allclose(np.asarray(got[run]), np.asarray(expected[prior]), rtol=1e-6)
     grads = jax.grad(
-        lambda p: jnp.sum(model.apply(params, obs, {"w": 0.5, "lo": {"prior": 0, "params": p}}))
+        lambda p: jnp.sum(
+            model.apply(params, obs, corrections.Hyper(0.5, lo=corrections.PriorChoice(0, p)))
+        )
     )(lo_params)
     assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree.leaves(grads))
     with pytest.raises(ValueError, match="at least one"):
@@ -144,7 +150,7 @@ def test_a_correction_on_a_perfect_q_lo_stays_near_zero_and_keeps_the_optimal_po
     # Seeds 0-9 at lr 1e-2 gave a largest |delta| of 0.071.
     cfg = small_config(total_samples=12_000, eval_every=6000, huber_delta=10.0, prioritized=False)
     trainer = dqn.make_train(cfg, TabularMDP(), model, ChainParams())
-    hp = dqn.HParams(lr=1e-2, exploration_fraction=0.0, eps_end=1.0, q={"w": 1.0})
+    hp = dqn.HParams(lr=1e-2, exploration_fraction=0.0, eps_end=1.0, q=corrections.Hyper(w=1.0))
     state, _ = jax.jit(trainer.train)(jax.random.key(0), hp)
     delta = np.asarray(state.params).reshape(N_STATES, N_ACTIONS)
     assert np.abs(delta).max() < 0.1  # TD noise only: the prior is already right
@@ -161,7 +167,7 @@ def test_a_correction_on_a_zero_q_lo_is_plain_dqn():
     zero = corrections.corrected(corrections.zero_q_lo((N_ACTIONS,)), table_qmodel(), 1.0)
     corr = dqn.make_train(cfg, env, zero, params)
     s1, _ = jax.jit(plain.train)(jax.random.key(3), hp)
-    s2, _ = jax.jit(corr.train)(jax.random.key(3), hp.replace(q={"w": 1.0}))
+    s2, _ = jax.jit(corr.train)(jax.random.key(3), hp.replace(q=corrections.Hyper(w=1.0)))
     np.testing.assert_allclose(np.asarray(s1.params), np.asarray(s2.params), atol=1e-6)
 
 

@@ -15,6 +15,7 @@ from dcjax import checkpoint, memory, presets
 from dcjax.networks import mlp_qmodel
 from experiments import crosswalk as cw_exp
 from experiments import fisheries as fi_exp
+from experiments import fisheries_methods
 
 
 def _reload(path):
@@ -187,21 +188,23 @@ def test_runs_of_one_trainer_are_rescored_by_one_evaluator():
     from experiments.training import greedy_evaluator
 
     params = single_boat()
-    qmodel, _ = fi_exp.single_boat_network(params)
+    qmodel, _ = fisheries_methods.single_boat_network(params)
     config = presets.fisheries_config(2000, num_envs=4, eval_every=2000, eval_episodes=8)
     trainer = dqn.make_train(config, Fisheries(), qmodel, params)
     a = greedy_evaluator(trainer, Fisheries, params, 8, 20)
     assert greedy_evaluator(trainer, Fisheries, params, 8, 20) is a
     assert greedy_evaluator(trainer, Fisheries, params, 9, 20) is not a
     flat = np.stack([ravel_pytree(qmodel.init(jax.random.key(k)))[0] for k in (1, 2)])
-    first = fi_exp.rescore(trainer, params, flat)
-    again = fi_exp.rescore(trainer, params, flat)
+    first = fisheries_methods.rescore(trainer, params, flat)
+    again = fisheries_methods.rescore(trainer, params, flat)
     np.testing.assert_array_equal(first, again)
     greedy_evaluator.cache_clear()  # a fresh one compiles anew and gives the same scores
-    np.testing.assert_array_equal(fi_exp.rescore(trainer, params, flat), first)
+    np.testing.assert_array_equal(fisheries_methods.rescore(trainer, params, flat), first)
     # The rows are scored concurrently: each as it scores alone.
     for i in range(len(flat)):
-        np.testing.assert_array_equal(fi_exp.rescore(trainer, params, flat[i : i + 1])[0], first[i])
+        np.testing.assert_array_equal(
+            fisheries_methods.rescore(trainer, params, flat[i : i + 1])[0], first[i]
+        )
 
 
 def test_a_sweeps_state_stays_until_its_results_are_recorded(tmp_path):
@@ -213,7 +216,7 @@ def test_a_sweeps_state_stays_until_its_results_are_recorded(tmp_path):
     from experiments import training
 
     params = single_boat()
-    qmodel, _ = fi_exp.single_boat_network(params)
+    qmodel, _ = fisheries_methods.single_boat_network(params)
     config = presets.fisheries_config(
         1200, num_envs=4, eval_every=400, eval_episodes=4, buffer_size=2000, train_start=400
     )

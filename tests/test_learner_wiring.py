@@ -167,7 +167,7 @@ def test_the_regulariser_is_added_to_the_loss_with_each_runs_lambda():
     table = np.asarray(trainer.unravel(flat)["table"], np.float64)
     square = np.mean(table[np.asarray(batch["obs"]).argmax(1)] ** 2)  # mean over batch, actions
     for lam in (0.3, 0.05):
-        hyper = {"w": 1.0, "lam": lam}
+        hyper = corrections.Hyper(w=1.0, lam=lam)
         td, _ = reference_td(trainer, model, flat, target, batch, cfg.discount, hyper=hyper)
         loss, _ = trainer.loss(flat, target, batch, weights, hyper)
         want = weighted_loss(td, weights, cfg.huber_delta) + lam * square
