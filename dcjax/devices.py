@@ -123,9 +123,8 @@ def unroll_threefry_on_cpu() -> bool:
     On the CPU JAX emits its 20 rounds as a 5-trip loop (to compile faster), and XLA runs each
     trip as a dozen small copies and kernels: a DQN step draws random bits some fifteen times,
     so these loops were thousands of operations per step. Unrolled, the bits are identical
-    (tested); measured: crosswalk DQN 5% faster (one run and five vmapped), compile time
-    unchanged. Uses JAX internals; where they differ (another JAX version) it changes nothing
-    and returns False.
+    (tested), and the crosswalk DQN runs faster (numbers: docs/performance.md). Uses JAX internals;
+    where they differ (another JAX version) it changes nothing and returns False.
     """
     try:
         from jax._src.interpreters import mlir

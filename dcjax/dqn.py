@@ -154,7 +154,7 @@ def make_train(
 
     # The learner keeps the trainable parameters as one flat vector: Adam, clipping, target
     # copies and masking then run as a few wide operations instead of one per layer array
-    # (measured: that per-array overhead dominated small networks on the CPU).
+    # (that per-array overhead dominated small networks on the CPU: docs/performance.md).
     _, unravel = ravel_pytree(zero_params(qmodel))
 
     def apply_flat(flat, obs, hyper):
@@ -222,7 +222,7 @@ def make_train(
         q = q_batch(params, batch["obs"], hyper)
         # The online network on s' in a pass of its own, outside the gradient: one pass over
         # s and s' together would carry zero cotangents for s' through the whole backward pass
-        # (measured: 4% slower for one run, 10% for five vmapped).
+        # (slower: docs/performance.md).
         q_next_online = None
         if config.double:
             q_next_online = q_batch(jax.lax.stop_gradient(params), batch["next_obs"], hyper)
@@ -283,9 +283,8 @@ def make_train(
     def learn(state: TrainState, hp: HParams, key, active):
         """``config.updates_per_step`` updates, in a loop rather than unrolled: unrolled, XLA
         fused each update's parameter arithmetic into the next update's consumers, which
-        recomputed it (measured: one crosswalk run 1.2x faster as a loop, 1.4x with two
-        threads). The stored transitions (286 MB for the crosswalk) are only read here, so they
-        stay out of the loop's carry, which XLA may copy."""
+        recomputed it (docs/performance.md). The stored transitions (286 MB for the crosswalk)
+        are only read here, so they stay out of the loop's carry, which XLA may copy."""
         rows = state.buffer.rows
         placeholder = jnp.zeros((0,) + rows.shape[1:], rows.dtype)
 

@@ -31,10 +31,9 @@ def relu(x: jax.Array) -> jax.Array:
     for every non-NaN input (``relu(-0.0) = +0.0`` in both; tested). XLA's CPU code for the
     maximum checks each element for NaN (a compare and a blend more, even with
     ``--xla_cpu_enable_fast_min_max``), which kept the (batch, 32) activations of a small
-    network in scalar code; the select is vectorised (read in the JIT code). Measured, in
-    turns in one process: three vmapped crosswalk DQN runs on one thread 1.04x faster, with
-    bit-identical parameters. A NaN becomes 0 here instead of staying NaN; the learner
-    reports non-finite parameters itself (``params_finite``).
+    network in scalar code; the select is vectorised (read in the JIT code; the gain:
+    docs/performance.md), with bit-identical parameters. A NaN becomes 0 here instead of staying
+    NaN; the learner reports non-finite parameters itself (``params_finite``).
     """
     return jnp.where(x > 0, x, 0.0)
 

@@ -211,9 +211,9 @@ class Executor:
       others (one thread per run; on accelerators the runs take the devices in turn). With
       several processes every process runs all of them on its own devices (the same results
       everywhere, and no speed-up: the commands use it for the small single-entity sweeps). A run's
-      result is bit-identical alone or in any sweep. Measured on 2 cores, five crosswalk DQN
-      runs: see the README (this replaced a ``lax.map`` over the runs inside one program,
-      which copied every run's 286 MB replay buffer in and out of the loop at every chunk).
+      result is bit-identical alone or in any sweep (its speed: docs/performance.md; this replaced a
+      ``lax.map`` over the runs inside one program, which copied every run's 286 MB replay buffer in
+      and out of the loop at every chunk).
     * ``mode="vmap"``: the runs vectorised in one program, split over the devices
       (:func:`program`); results differ from ``map``'s in the last bits, and are the same
       in any sweep that puts two or more runs on every device.
@@ -307,8 +307,8 @@ class Executor:
         self._chunk.lower(state, hparams).compile()
 
 
-# One worker: compiles already use both cores of a small machine, so two at once gain nothing
-# (measured); what pays is compiling while another sweep executes.
+# One worker: compiles already use both cores of a small machine, so two at once gain nothing;
+# what pays is compiling while another sweep executes.
 _AHEAD = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="dcjax-compile")
 
 
@@ -319,8 +319,7 @@ def compile_ahead(
 
     A later :func:`run` with arguments of the same shapes and ``mode`` finds them compiled, so
     their compilation overlaps whatever runs meanwhile, e.g. another sweep's training
-    (measured on 2 cores: a 10-boat program compiled during another's 10 s of training, 28.7 s
-    one after the other, 22.1 s overlapped). Only shapes matter: ``hparams`` may hold
+    (docs/performance.md). Only shapes matter: ``hparams`` may hold
     placeholders of the real values' structure. Compilations queue and run one at a time.
     Call ``.result()`` on the returned future before that ``run`` (a run started earlier
     compiles the programs again); it re-raises any error of the compilation.

@@ -58,7 +58,7 @@ class Layout:
 @struct.dataclass
 class Buffer:
     # All transitions as rows of one float32 array: one gather per batch instead of one per
-    # field (measured 6 us against 30 us for five fields). Integer fields (actions) are exact
+    # field (docs/performance.md). Integer fields (actions) are exact
     # in float32 up to 2^24.
     rows: jax.Array  # (capacity, width) float32
     layout: Layout
@@ -192,10 +192,8 @@ def _touch(array: jax.Array, index: jax.Array) -> jax.Array:
     A prefetch. The rows of a large buffer are cache misses, and XLA's gather copies one row
     after the other, so the processor waits for a few rows' misses at a time; this small
     gather of a dozen floats per row has all the rows' misses in flight at once, and the
-    real gather then reads from the cache. Measured in turns in one process, three vmapped
-    crosswalk DQN runs on one thread: 1.05x, 1.07x and 1.09x faster, parameters
-    bit-identical; the gather's share of a ``perf`` profile fell from 7.6% to 0.7%, the touch
-    taking 3.4%. ``0 * x`` is 0 for every finite x.
+    real gather then reads from the cache (the gain: docs/performance.md), parameters
+    bit-identical. ``0 * x`` is 0 for every finite x.
     """
     width = array.shape[1]
     cols = jnp.asarray(sorted(set(range(0, width, 16)) | {width - 1}))

@@ -438,7 +438,7 @@ def normalise(ego_x, ego_v, ped_y, ped_v, params: CrosswalkParams) -> jax.Array:
     # column; the values are finite). XLA fuses a gather-like interleave into its consumers,
     # which then recompute the sensor noise and the occlusion test for every element they
     # read: four times over for the k-Markov history at a reset. A dot's output is
-    # materialised once (measured: 5% of a whole crosswalk DQN run, benchmarks/).
+    # materialised once (docs/performance.md).
     return jnp.matmul(grouped, _interleave(n), precision=jax.lax.Precision.HIGHEST)
 
 

@@ -50,7 +50,7 @@ def uniform(key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
 
     A drop-in for ``jax.random.uniform`` where a step needs dozens of draws per environment:
     one threefry call turns the key into two seed words, then each draw is the counter-based
-    hash of this module (measured 4x cheaper than threefry per draw on the 2-core machine).
+    hash of this module, several times cheaper than threefry per draw (docs/performance.md).
     Draw ``c`` depends only on the key and ``c``, so results do not depend on batching.
     """
     words = jax.random.bits(key, (2,), jnp.uint32)
@@ -62,10 +62,10 @@ def uniform_int(key: jax.Array, shape: tuple[int, ...], n: int) -> jax.Array:
     """Integers on ``0 .. n - 1``, int32, one 32-bit threefry word each.
 
     ``jax.random.randint`` draws two words per value and reduces them modulo the span, which
-    measured 7x the cost of the words alone (162 ns of a 1.3 us fisheries step for 10
-    actions). Here a power-of-two ``n`` takes the top bits, exactly uniform; any other ``n``
-    (below 2^16) takes the top 32 bits of ``word * n`` (Lemire's multiply-shift, without its
-    rejection step): each value's probability is within ``1 / 2^32`` of ``1 / n``.
+    costs several times the words alone (docs/performance.md). Here a power-of-two ``n`` takes the
+    top bits, exactly uniform; any other ``n`` (below 2^16) takes the top 32 bits of ``word * n``
+    (Lemire's multiply-shift, without its rejection step): each value's probability is within ``1 /
+    2^32`` of ``1 / n``.
     """
     if not isinstance(n, int | np.integer) or not 1 <= n < 2**16:
         raise ValueError(f"n must be an int in [1, 65536), got {n!r}")
@@ -97,11 +97,11 @@ def cos_sin_turns(t: jax.Array) -> tuple[jax.Array, jax.Array]:
     """``(cos 2 pi t, sin 2 pi t)`` in float32 from elementwise arithmetic only.
 
     XLA's CPU backend calls the C library's scalar ``sinf`` / ``cosf`` element by element,
-    which keeps the whole fused loop around them scalar: measured 3x the cost of the crosswalk
-    observation on the 2-core machine. Here the angle, in turns, is split into the nearest
-    quarter turn ``q`` and a remainder ``x`` with ``|x| <= pi / 4``, where Taylor series to
-    x^11 / x^10 are accurate to float32 rounding (error < 1e-9 before rounding); the quarter
-    turn then permutes and negates them. Absolute error below 1e-6 for |t| <= 1 (tested).
+    which keeps the whole fused loop around them scalar (docs/performance.md). Here the angle, in
+    turns, is split into the nearest quarter turn ``q`` and a remainder ``x`` with ``|x| <= pi /
+    4``, where Taylor series to x^11 / x^10 are accurate to float32 rounding (error < 1e-9 before
+    rounding); the quarter turn then permutes and negates them. Absolute error below 1e-6 for |t| <=
+    1 (tested).
     """
     t = jnp.asarray(t, jnp.float32)
     quarters = jnp.round(4.0 * t)

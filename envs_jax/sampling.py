@@ -3,7 +3,7 @@
 Why not ``jax.random.poisson`` / ``binomial``: both are exact rejection samplers, but under
 ``vmap`` their ``while_loop`` runs every lane until the unluckiest of thousands is accepted, and
 their float32 ``lgamma`` differences lose several digits at counts of 1e5 (the fisheries' scale).
-Measured on the 2-core machine: 3.7M Poisson draws/s, i.e. under 0.4M fisheries steps/s.
+That is too slow for the fisheries' steps (docs/performance.md).
 
 What this module does instead, keeping the distribution exact:
 
@@ -46,7 +46,7 @@ from envs_jax.random_draws import GOLDEN, cos_sin_turns, counter_uniform, lane_s
 _U32 = jnp.uint32
 _INVERSION_TERMS = 48  # mean < 10: P(X >= 48) < 1e-17, far below float32 resolution
 _SMALL_MEAN = 10.0
-_FULL_WIDTH_ATTEMPTS = 3  # unrolled in the smallest slow-path buffer (measured 2.5% faster than 4)
+_FULL_WIDTH_ATTEMPTS = 3  # unrolled in the smallest slow-path buffer (faster than 4)
 _MIN_BUFFER = 64
 _BUFFER_FRACTION = 0.25
 _SPARSE_BUFFER_FRACTION = 1 / 32
@@ -102,7 +102,7 @@ def bd0(x: jax.Array, mean: jax.Array) -> jax.Array:
 def _log1p(x: jax.Array) -> jax.Array:
     """``log(1 + x)`` to a few ulp, from elementwise arithmetic and one log. Not ``jnp.log1p``:
     XLA's CPU backend calls the C library's scalar ``log1pf``, which keeps the whole fused
-    acceptance test around it scalar (measured: 6% of the fisheries step). Nor Goldberg's
+    acceptance test around it scalar (docs/performance.md). Nor Goldberg's
     ``log(u) x / (u - 1)``: XLA simplifies ``(1 + x) - 1`` to ``x``, which leaves the plain
     ``log(1 + x)`` (relative error up to 1 at |x| near 1e-7). For |x| <= 1/2 it is
     ``2 atanh(s)`` with ``s = x / (2 + x)``, |s| <= 1/3, as its odd series to s^21 (the next
@@ -148,8 +148,8 @@ def binomial_log_pmf(k: jax.Array, n: jax.Array, p: jax.Array) -> jax.Array:
 
 def _buffer_size(lanes: int, fraction: float = _BUFFER_FRACTION) -> int:
     """Lanes of the slow-path buffer, a multiple of 64: by default a quarter, above the ~22%
-    that attempt 0's squeeze rejects at the fisheries' means (measured; a batch with more
-    small-mean lanes takes further rounds). A sixth measured 10% slower on the fisheries step.
+    that attempt 0's squeeze rejects at the fisheries' means (a batch with more small-mean
+    lanes takes further rounds); a smaller one was slower (docs/performance.md).
     The masked reset's spread gathers its few non-empty environments into 1/32. Small batches
     use every lane."""
     if lanes <= 4 * _MIN_BUFFER:
@@ -185,15 +185,15 @@ def _rejection_driver(
     buffer, the full test runs only where it is needed: attempt 0's, then attempt 1's squeeze;
     the ~12% left go down to a buffer a quarter the size for attempt 1's full test and attempt
     2's squeeze, and so on to a buffer of at most 256 lanes, which runs the full tests of the
-    next attempts unrolled and a loop for the rare lane rejected every time. Measured on the
-    2-core machine: 1.15x the fisheries step of one buffer running four full attempts on all
-    its lanes (about four times the full tests), with the same samples up to float32 rounding
-    (the tests compile in other fusions; a proposal within rounding of the boundary may flip).
+    next attempts unrolled and a loop for the rare lane rejected every time: faster than one
+    buffer running four full attempts on all its lanes (docs/performance.md), with the same samples
+    up to float32 rounding (the tests compile in other fusions; a proposal within rounding of the
+    boundary may flip).
 
     Why the rounds and the buffer carry one array with -1 for "not yet accepted" rather than a
     sample and a flag: XLA's CPU compiler fuses the elementwise acceptance tests into every
     consumer, so each extra consumer (a flag, an argmax over attempts, a gather of the chosen
-    attempt) recomputes all of them; measured, that was 40% of the fisheries step.
+    attempt) recomputes all of them (docs/performance.md).
     """
     lanes = seed0.shape[0]
     consts = make_consts(**inputs)
@@ -287,8 +287,8 @@ def _inversion(p0: jax.Array, ratio: Callable[[int], jax.Array], u: jax.Array) -
     ``p0`` = P(K = 0); ``ratio(j)`` = P(K = j + 1) / P(K = j) for j < _INVERSION_TERMS - 1
     (a recurrence: no lgamma, which costs more than the rest of the inversion together). The
     terms are unrolled as running products and sums over the lanes, which XLA fuses into one
-    pass; as (lanes, terms) arrays with cumprod / cumsum they cost 4x more on a CPU (measured:
-    20% of the fisheries step), with the same sums in the same order.
+    pass; as (lanes, terms) arrays with cumprod / cumsum they cost more on a CPU
+    (docs/performance.md), with the same sums in the same order.
     """
     prod = jnp.ones_like(p0)
     cdf = p0 * prod
@@ -580,7 +580,7 @@ def multinomial_equal(
 
     ``sparse=True`` for batches where most totals are 0 (a masked reset): the environments
     with a total to spread are gathered first, so the nine draws of 10 bins run on 1/32 of
-    them (measured: 4-7% of a fisheries step). The samples are the same either way.
+    them (docs/performance.md). The samples are the same either way.
     """
     if bins < 1:
         raise ValueError(f"bins must be >= 1, got {bins}")

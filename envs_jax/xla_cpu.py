@@ -29,8 +29,8 @@ def materialise(x: jax.Array) -> jax.Array:
     and a key's threefry rounds run again in every lane of every sampler that hashes it.
     The output of a matrix product is always stored, so ``x`` goes through a product with the
     identity over its last axis (in rows of 128 if longer), exact since each output has one
-    nonzero term (integers wrap around, so also for unsigned ones). Measured: one crosswalk
-    reset of 80 environments 53 -> 28 us on the 2-core machine.
+    nonzero term (integers wrap around, so also for unsigned ones). Its gain:
+    docs/performance.md.
     """
     x = jnp.asarray(x)
     if jnp.issubdtype(x.dtype, jnp.integer):
@@ -54,7 +54,7 @@ def materialise_key(key: jax.Array) -> jax.Array:
 
     For keys made by ``jax.random.split(key, n)`` in a loop that then vmaps an environment
     over them: XLA would otherwise fuse that split into every use of the environment's own
-    keys, running both threefry levels again for each (measured: 15% of a fisheries step).
+    keys, running both threefry levels again for each (docs/performance.md).
     """
     if not jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
         return materialise(key)

@@ -370,18 +370,15 @@ def fisheries(out: Path, preset: dict, done: dict, run_seeds: list[int], save) -
     todo = [k for k in fisheries_cells(preset) if f"fisheries_{k}" not in done]
     if not todo:
         return
-    single_q, _, single_params, _ = fisheries_f1.single_networks(
+    _, _, single_params, _ = fisheries_f1.single_networks(
         f1, num_envs, run_seeds, out, "ablation_fisheries_single"
     )
     env, params = Fisheries(), multi_boat()
-    obs0, _ = env.reset(jax.random.key(0), params)
-    n, n_actions = params.n_boats, len(params.actions)
     cfg = fm.config_for(f1, f1["correction"], num_envs)
     for name in todo:
         cell = FISHERIES_CELLS[name]
         t0 = time.perf_counter()
-        delta = fm.delta_network(obs0, n, n_actions, cell.correction)
-        model = fm.swept_correction(fm.per_boat_single_q(single_q), delta, single_params[0])
+        model = fm.q_model("max_sum_correction_reg", fm.Build(params, cell.correction))
         trainer = dqn.make_train(cfg, cell.correction.train_env(env), model, params, eval_env=env)
         hp = sweep.stack([fm.correction_hparams(cell.lam, p) for p in single_params])
         result = run_sweep(

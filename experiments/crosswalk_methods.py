@@ -387,7 +387,7 @@ def load_q(path: Path | str, fuse: str | None = None, env: str | None = None) ->
     config = checkpoint.read_config(path)
     network = config.get("network", {})
     method = network.get("method")
-    if method not in TRAINED:
+    if method not in BUILDERS:
         raise ValueError(f"{path} is not a crosswalk policy of this project (method={method!r})")
     trained_in = network.get("env", LEGACY_ENV)
     env = trained_in if env is None else env

@@ -39,7 +39,7 @@ from tqdm import tqdm
 from dcjax import distributed, dqn, planning, presets, sweep
 from dcjax.evaluate import fixed_or_random_policy, make_evaluator
 from envs_jax.fisheries import Fisheries, multi_boat, single_boat
-from experiments import fisheries_f1
+from experiments import fisheries_f1, fisheries_regularization
 from experiments.common import (
     command,
     holds_out,
@@ -321,7 +321,7 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     if args.command == "regularization":
         try:
-            payload = fisheries_f1.select_regularization(
+            payload = fisheries_regularization.select_regularization(
                 args.out,
                 "quick" if args.quick else "full",
                 lambdas=tuple(args.lambdas or fisheries_f1.LAMBDAS),

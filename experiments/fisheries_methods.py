@@ -11,7 +11,9 @@ from a :class:`Build` (the problem, stationary or time-aware, and the correction
   of F1, chosen per run (``corrections.PriorChoice``: 0 the max-sum of the run's own frozen
   single networks, 1 the DP Q-table of the local problem), with the regulariser
   ``lambda * mean(delta^2)``, lambda each run's own (:func:`correction_hparams`).
-* ``max_sum_correction``: the correction of the frozen single networks alone, unregularised.
+* ``max_sum_correction``: the correction of the frozen single networks alone, unregularised;
+  ``max_sum_correction_reg`` the same with the regulariser (the choice of lambda, the
+  ablation's cells).
 
 The learner trains each of them alike (``dcjax.dqn.make_train``); how a method learns (its
 reward, its budget) is the experiment's. Also here: the single-boat network's scoring
@@ -208,6 +210,12 @@ def _corrections(b: Build) -> QModel:
     return swept_correction(priors, _delta(b), lo)
 
 
+def _max_sum_correction_reg(b: Build) -> QModel:
+    single_q = _single_boat(b)
+    per_boat = per_boat_single_q(single_q, b.values)
+    return swept_correction(per_boat, _delta(b), zero_params(single_q))
+
+
 def _max_sum_correction(b: Build) -> QModel:
     single_q = _single_boat(b)
     per_boat = per_boat_single_q(single_q, b.values)
@@ -222,6 +230,7 @@ BUILDERS: dict[str, Callable[[Build], QModel]] = {
     "vdn": _vdn,
     "corrections": _corrections,
     "max_sum_correction": _max_sum_correction,
+    "max_sum_correction_reg": _max_sum_correction_reg,
 }
 
 

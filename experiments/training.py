@@ -262,8 +262,7 @@ def greedy_evaluator(trainer: Trainer, make_env, params, episodes: int, max_step
     """``run(key, (flat, hyper)) -> EvalResult``: the greedy policy of ``trainer``'s Q-model
     (flat parameters, its ``HParams.q``) on ``episodes`` episodes of ``make_env()`` with
     ``params``. Built once per set of arguments, so that the runs of one trainer scored in
-    turns share one compiled evaluation: F1's four corrections and F5's budgets of a method
-    compiled one each before (measured: 8-9 s each for the 10-boat fisheries, cold)."""
+    turns share one compiled evaluation (F1's four corrections, F5's budgets of a method)."""
     act = lambda key, obs, theta: trainer.greedy(theta[0], obs, theta[1])
     return make_evaluator(make_env(), params, act, episodes, max_steps)
 

@@ -15,7 +15,7 @@ from dcjax import checkpoint, memory, presets
 from dcjax.networks import mlp_qmodel
 from experiments import crosswalk as cw_exp
 from experiments import fisheries as fi_exp
-from experiments import fisheries_methods
+from experiments import fisheries_methods, fisheries_regularization
 
 
 def _reload(path):
@@ -167,14 +167,12 @@ def test_results_record_the_cpus_model_and_vector_extensions():
 
 def test_regularization_choice_refuses_bad_arguments_before_training(tmp_path):
     # Its run (a 10-boat program, about 50 s here) is left to the command itself.
-    from experiments import fisheries_f1
-
     with pytest.raises(ValueError, match="lambdas"):
-        fisheries_f1.select_regularization(tmp_path, "tiny", lambdas=(-1.0,))
+        fisheries_regularization.select_regularization(tmp_path, "tiny", lambdas=(-1.0,))
     with pytest.raises(ValueError, match="select"):
-        fisheries_f1.select_regularization(tmp_path, "tiny", select="last")
+        fisheries_regularization.select_regularization(tmp_path, "tiny", select="last")
     with pytest.raises(ValueError, match="preset"):
-        fisheries_f1.select_regularization(tmp_path, "huge")
+        fisheries_regularization.select_regularization(tmp_path, "huge")
     assert not list(tmp_path.iterdir())
 
 
