@@ -10,6 +10,7 @@ import pytest
 from benchmarks import env_throughput, train_throughput
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(  # one size for the fisheries: its exact samplers compile slowly
     "env, variants, sizes",
     [("crosswalk", ["train", "eval"], [2, 4]), ("fisheries", ["exact", "normal"], [4])],

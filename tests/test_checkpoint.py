@@ -67,6 +67,7 @@ def test_a_corrupted_array_member_gets_a_clear_error(tmp_path):
         checkpoint.restore(path, {"w": jnp.zeros(1000)})
 
 
+@pytest.mark.slow
 def test_checkpoint_refuses_a_different_architecture(tmp_path):
     small = mlp_qmodel(jnp.zeros(4), 3, (8,))
     big = mlp_qmodel(jnp.zeros(4), 3, (16,))

@@ -45,6 +45,7 @@ def test_fusions_and_factorised_joint_argmax_against_brute_force():
         )
 
 
+@pytest.mark.slow
 def test_decomposed_q_lo_fuses_the_single_network_over_slots():
     single = mlp_qmodel(jnp.zeros((4, 4)), 4, (8,))
     params = single.init(jax.random.key(0))
@@ -58,6 +59,7 @@ def test_decomposed_q_lo_fuses_the_single_network_over_slots():
     np.testing.assert_allclose(np.asarray(q_min(hist)), per_slot.min(0), rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_the_correction_trains_delta_only():
     lo_net = mlp_qmodel(jnp.zeros(3), 2, (4,))
     lo_params = lo_net.init(jax.random.key(0))
@@ -140,6 +142,7 @@ def test_switch_q_lo_picks_each_runs_prior_in_one_program():
         corrections.switch_q_lo()
 
 
+@pytest.mark.slow
 def test_a_correction_on_a_perfect_q_lo_stays_near_zero_and_keeps_the_optimal_policy():
     q_star = jnp.asarray(optimal_q(), jnp.float32)
     model = corrections.corrected(lambda obs: obs @ q_star, table_qmodel(), weight=1.0)
@@ -159,6 +162,7 @@ def test_a_correction_on_a_perfect_q_lo_stays_near_zero_and_keeps_the_optimal_po
     )
 
 
+@pytest.mark.slow
 def test_a_correction_on_a_zero_q_lo_is_plain_dqn():
     env, params = TabularMDP(), ChainParams()
     cfg = small_config(total_samples=4000, eval_every=2000)
@@ -171,6 +175,7 @@ def test_a_correction_on_a_zero_q_lo_is_plain_dqn():
     np.testing.assert_allclose(np.asarray(s1.params), np.asarray(s2.params), atol=1e-6)
 
 
+@pytest.mark.slow
 def test_per_agent_networks_and_vdn_shapes():
     obs = jnp.linspace(0.5, 1.5, 10)
     per_agent = per_agent_qmodel(obs, 10, 4, (16,))
@@ -207,6 +212,7 @@ def test_the_crosswalk_fusions_are_the_ones_named():
         np.testing.assert_allclose(np.asarray(value), reduce(per_slot, axis=0), rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_global_reward_shares_the_team_reward():
     from envs_jax.fisheries import Fisheries, multi_boat
     from envs_jax.wrappers import GlobalReward

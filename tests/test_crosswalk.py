@@ -142,6 +142,7 @@ def test_pedestrians_leave_at_y_10():
     np.testing.assert_allclose(np.asarray(obs[2:4]), [-2.2, 0.0], atol=1e-6)
 
 
+@pytest.mark.slow
 def test_ego_kinematics_per_simulation_step():
     # v = 7.5, a = +2 for 0.5 s. One step: x += 7.5 * 0.5 + 0.25 = 4.0, v clipped to 8.
     # Five steps of 0.1 s: v = 7.5, 7.7, 7.9, 8 (clipped), 8, so x += .76 + .78 + .80 + .81 + .81.
@@ -172,6 +173,7 @@ def test_collisions_are_checked_at_every_sub_step():
     assert float(s.ego_x) == pytest.approx(26.4, abs=1e-5)
 
 
+@pytest.mark.slow
 def test_pedestrian_speed_noise_takes_three_values():
     params = cw.train(max_peds=10)  # noise 1: next speeds 0, 1, 2
     state = make_state(5.0, 6.0, [(25.0, -5.0, 1.0)] * 10)
@@ -182,6 +184,7 @@ def test_pedestrian_speed_noise_takes_three_values():
     np.testing.assert_allclose(counts / counts.sum(), 1 / 3, atol=0.01)
 
 
+@pytest.mark.slow
 def test_appearances_take_the_slot_above_the_highest_occupied_one():
     params = cw.train(max_peds=4, p_birth=1.0, **{k: 0.0 for k in ("ped_speed_noise",)})
     # Slot 1 occupied, slot 0 vacated: the newcomer takes slot 2, at the start of the crosswalk,
@@ -251,6 +254,7 @@ def test_observation_normalisation_and_the_absent_constant():
     assert ENV.observation_space(params).shape == (8,)
 
 
+@pytest.mark.slow
 def test_sensor_noise_has_the_configured_spread():
     params = cw.train(max_peds=1)
     state = make_state(10.0, 4.0, [(25.0, 2.0, 1.0)])
@@ -264,6 +268,7 @@ def test_sensor_noise_has_the_configured_spread():
     assert abs(np.corrcoef(y, v)[0, 1]) < 0.03
 
 
+@pytest.mark.slow
 def test_k_markov_reset_repeats_the_first_observation_then_shifts():
     env = KMarkov(ENV, k=4)
     params = cw.train()
@@ -278,6 +283,7 @@ def test_k_markov_reset_repeats_the_first_observation_then_shifts():
         KMarkov(ENV, k=0)
 
 
+@pytest.mark.slow
 def test_k_markov_autoreset_refills_the_history():
     env = KMarkov(ENV, k=4)
     params = cw.train(max_peds=1, **QUIET)
@@ -293,6 +299,7 @@ def test_k_markov_autoreset_refills_the_history():
     np.testing.assert_array_equal(np.asarray(info["final_obs"][:3]), np.asarray(hist[1:]))
 
 
+@pytest.mark.slow
 def test_decomposition_equals_the_single_pedestrian_environment():
     k = 4
     full_params = cw.evaluation(max_peds=3, **QUIET)
@@ -325,6 +332,7 @@ def test_decomposition_equals_the_single_pedestrian_environment():
         cw.decompose(jnp.zeros((4, 7)))
 
 
+@pytest.mark.slow
 def test_episode_statistics_under_vmap_with_autoreset():
     env = EpisodeStatistics(ENV)
     params = cw.train()
@@ -354,6 +362,7 @@ def test_episode_statistics_under_vmap_with_autoreset():
 # Determinism, batching, parameters
 
 
+@pytest.mark.slow
 def test_same_key_same_episode_and_vmap_equals_loop():
     params = cw.evaluation()
     keys = jax.random.split(jax.random.key(7), 8)
@@ -695,6 +704,7 @@ def occupancy_differences(params) -> list:
     ]
 
 
+@pytest.mark.slow
 def test_appearances_statistically_equal_to_the_numpy_reference():
     params = cw.train(max_peds=SLOTS)
     assert occupancy_differences(params) == []

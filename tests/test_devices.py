@@ -78,6 +78,7 @@ def _sums(script: str) -> tuple[float, float]:
     return tuple(float(x) for x in out.split("ok", 1)[1].split()[:2])
 
 
+@pytest.mark.slow
 def test_the_settings_reach_xla_before_it_starts():
     """The settings reach XLA, seen in how it rounds (speed is the benchmarks' business)."""
     column, squares = _sums(_SETTINGS_SCRIPT)
@@ -122,6 +123,7 @@ def test_an_xla_flag_is_added_unless_the_user_set_it():
     assert add("--ab=1", "--a=true") == "--ab=1 --a=true"
 
 
+@pytest.mark.slow
 def test_unrolled_threefry_gives_the_same_bits():
     script = textwrap.dedent(
         """

@@ -43,6 +43,7 @@ def test_double_dqn_target_by_hand():
     np.testing.assert_allclose(np.asarray(own), [[6.0, 22.0]])
 
 
+@pytest.mark.slow
 def test_dueling_aggregation_by_hand():
     q = dueling(jnp.array([2.0]), jnp.array([1.0, 2.0, 6.0]))
     np.testing.assert_allclose(np.asarray(q), [0.0, 1.0, 5.0])  # 2 + A - mean(A) = 2 + A - 3
@@ -162,6 +163,7 @@ def test_a_q_model_without_one_value_per_action_is_refused_before_compiling():
 # Known answer: DQN finds Q* of the small MDP
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("prioritized", [False, True])
 def test_dqn_converges_to_the_optimal_q_of_a_small_mdp(prioritized):
     env, params = TabularMDP(), ChainParams()
@@ -225,6 +227,7 @@ def test_dqn_learns_q_star_where_episodes_terminate():
     np.testing.assert_allclose(learned, q_star, atol=tolerance)
 
 
+@pytest.mark.slow
 def test_update_to_sample_ratio_does_not_depend_on_num_envs():
     env, params = TabularMDP(), ChainParams()
     hp = dqn.HParams(lr=1e-2, exploration_fraction=0.0, eps_end=1.0)
@@ -241,6 +244,7 @@ def test_update_to_sample_ratio_does_not_depend_on_num_envs():
 # Determinism, sweeps, chunks, checkpoints
 
 
+@pytest.mark.slow
 def test_keep_best_keeps_the_best_evaluations_parameters_and_changes_nothing_else(tmp_path):
     plain, kept = small_trainer(total=8000), small_trainer(total=8000, keep_best=True)
     seeds, hp, settings = sweep.grid(dqn.HParams(lr=3e-3, exploration_fraction=0.2), 2)

@@ -61,6 +61,7 @@ CASES = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_episode_loop_matches_the_full_length_scan_bit_for_bit(case):
     env, params, max_steps = CASES[case]()

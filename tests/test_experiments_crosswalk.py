@@ -14,6 +14,7 @@ from dcjax.evaluate import make_evaluator
 from experiments import crosswalk as exp
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env", ["paper", "released_2019"])
 def test_baselines_command(tmp_path, env):
     exp.main(["baselines", "--episodes", "200", "--env", env, "--out", str(tmp_path)])
@@ -46,6 +47,7 @@ def test_baselines_command(tmp_path, env):
     assert exp.crossing_metrics(alone(jax.random.fold_in(jax.random.key(0), job)), params) == rule
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env", ["paper", "released_2019"])
 def test_render_command(tmp_path, env, capsys):
     exp.main(
@@ -66,6 +68,7 @@ def test_render_rejects_unknown_policy(tmp_path):
         exp.main(["render", "--policy", "accel_3", "--out", str(tmp_path)])
 
 
+@pytest.mark.slow
 def test_fuse_slots_seen_plus_one_adds_one_unseen_term():
     from experiments import crosswalk_methods as cm
 

@@ -32,6 +32,7 @@ def _reload(path):
     return qmodel, params, config
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("select", ["final", "best"])
 def test_fisheries_single_command(tmp_path, select):
     args = ["single", "--seeds", "2", "--budget", "2000", "--eval-every", "400"]
@@ -66,6 +67,7 @@ def test_fisheries_single_command(tmp_path, select):
     assert not (tmp_path / "fisheries_single_state.npz").exists()  # removed once finished
 
 
+@pytest.mark.slow
 def test_crosswalk_single_command(tmp_path):
     # By default (--select best): each run's best snapshot, scored again on new episodes.
     args = ["single", "--seeds", "2", "--budget", "20000", "--eval-every", "10000"]
@@ -176,6 +178,7 @@ def test_regularization_choice_refuses_bad_arguments_before_training(tmp_path):
     assert not list(tmp_path.iterdir())
 
 
+@pytest.mark.slow
 def test_runs_of_one_trainer_are_rescored_by_one_evaluator():
     """F1's corrections (one trainer) are scored in turns by one evaluator, so its program
     compiles once for all of them; its scores are a fresh evaluator's."""
@@ -205,6 +208,7 @@ def test_runs_of_one_trainer_are_rescored_by_one_evaluator():
         )
 
 
+@pytest.mark.slow
 def test_a_sweeps_state_stays_until_its_results_are_recorded(tmp_path):
     """The commands remove a sweep's training state only once its results are written: one
     killed while it scores or saves the trained runs resumes from the last checkpoint
@@ -235,6 +239,7 @@ def test_a_sweeps_state_stays_until_its_results_are_recorded(tmp_path):
     training.discard_state(tmp_path, "s")  # nothing left to remove: no error
 
 
+@pytest.mark.slow
 def test_a_results_folder_takes_one_command_at_a_time(tmp_path):
     import os
     import subprocess
@@ -276,6 +281,7 @@ def test_a_sweep_too_large_for_the_memory_ends_the_command_with_its_sizes(tmp_pa
     assert not list(tmp_path.iterdir())  # nothing written
 
 
+@pytest.mark.slow
 def test_a_diverged_run_is_recorded_the_others_kept_and_the_command_exits_non_zero(
     tmp_path, monkeypatch
 ):

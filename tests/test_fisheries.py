@@ -43,6 +43,7 @@ def runner():
     return make_evaluator(ENV, p, fixed_or_random_policy(ENV.action_space(p)), 400, 100)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("theta,name", [(-1, "random"), (2, "fixed_0.3"), (1, "fixed_0.5")])
 def test_scores_agree_with_numpy_reference(runner, theta, name):
     p = multi_boat()
@@ -65,6 +66,7 @@ def test_paper_fixed_action_scores(runner):
         assert abs(runner(jax.random.key(5), theta).mean - value) < tolerance[theta]
 
 
+@pytest.mark.slow
 def test_normal_sampler_changes_reference_scores_by_less_than_001(runner):
     approx = multi_boat(sampler="normal")
     # The exact sampler's evaluator is the module's (400 episodes): one compilation fewer.
@@ -77,6 +79,7 @@ def test_normal_sampler_changes_reference_scores_by_less_than_001(runner):
         assert abs(scores[0] - scores[1]) < 0.01
 
 
+@pytest.mark.slow
 def test_invariants_and_reward_formula():
     p = multi_boat()
     keys = jax.random.split(jax.random.key(0), 256)
@@ -115,6 +118,7 @@ def test_mating_hand_computed():
     assert int(mate(jnp.int32(300000), p)) == 300000
 
 
+@pytest.mark.slow
 def test_collapse_terminates_and_horizon_truncates():
     p = multi_boat()
     obs, state = RESET(jax.random.key(0), p)
@@ -147,6 +151,7 @@ def test_time_aware_observation_and_single_boat():
     assert r.shape == (1,)
 
 
+@pytest.mark.slow
 def test_determinism_and_vmap_equals_loop():
     p = multi_boat()
     keys = jax.random.split(jax.random.key(3), 6)
@@ -168,6 +173,7 @@ def test_determinism_and_vmap_equals_loop():
     np.testing.assert_array_equal(np.asarray(again[0]), np.asarray(obs_v))
 
 
+@pytest.mark.slow
 def test_autoreset_starts_a_new_episode():
     p = multi_boat()
     obs, state = RESET(jax.random.key(0), p)
@@ -181,6 +187,7 @@ def test_autoreset_starts_a_new_episode():
     pytest.fail("greedy fishing should collapse within 10 seasons")
 
 
+@pytest.mark.slow
 def test_masked_reset_equals_reset_where_done():
     # The cheap reset of step_autoreset must be exactly reset() for the episodes that end,
     # through the wrappers too, and spread nothing elsewhere.
@@ -233,6 +240,7 @@ def test_validation_property(share, f_min):
             multi_boat(actions=(share,), min_population=f_min)
 
 
+@pytest.mark.slow
 def test_params_survive_jit_and_vmap():
     p = multi_boat()
     batch = jax.tree.map(lambda x: jnp.stack([x, x]), p)
@@ -241,6 +249,7 @@ def test_params_survive_jit_and_vmap():
     assert obs.shape == (2, 10)
 
 
+@pytest.mark.slow
 def test_switch_policy_scores_each_policy_as_its_own_evaluator():
     p = single_boat()
     space = ENV.action_space(p)

@@ -104,6 +104,7 @@ def test_gymnax_0_0_api_from_a_stand_in():
         GymnaxEnv(object())
 
 
+@pytest.mark.slow
 def test_random_cartpole_episodes_match_gymnax_own_rollouts():
     env, params = gymnax_env("CartPole-v1")
     native, _ = gymnax.make("CartPole-v1")

@@ -99,6 +99,7 @@ def test_no_project_import_is_hidden_in_a_function():
     assert nested == {}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env", ["crosswalk", "fisheries"])
 def test_every_registered_method_builds_a_q_model(env):
     if env == "crosswalk":

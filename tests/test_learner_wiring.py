@@ -175,6 +175,7 @@ def test_the_regulariser_is_added_to_the_loss_with_each_runs_lambda():
         assert lam * square > 1e-2  # large enough to be missed
 
 
+@pytest.mark.slow
 def test_vdn_measures_the_td_error_on_the_team_mean_with_the_mean_reward():
     env, params = AgentsMDP(), AgentsParams(per_agent_reward=True)
     model = vdn.vdn_agents(
@@ -202,6 +203,7 @@ def test_vdn_measures_the_td_error_on_the_team_mean_with_the_mean_reward():
     assert np.abs(summed - td).max() > 1e-2
 
 
+@pytest.mark.slow
 def test_decomposed_dqn_has_one_td_error_per_agent_and_priorities_from_their_mean():
     env, params = AgentsMDP(), AgentsParams()
     model = per_agent_qmodel(jnp.zeros(N_STATES), K, A, (8,))
@@ -247,6 +249,7 @@ def np_adam(grads, lr, b1=0.9, b2=0.999, eps=1e-8):
     return steps
 
 
+@pytest.mark.slow
 def test_an_update_is_adam_on_the_clipped_gradient_of_the_weighted_loss():
     model = mlp_qmodel(jnp.zeros(N_STATES), N_ACTIONS, (6,))
     clip = 0.05
@@ -302,6 +305,7 @@ def test_the_learning_rate_reaches_adam():
 # Inside a chunk: the target network's copies and joint exploration
 
 
+@pytest.mark.slow
 def test_the_target_network_is_copied_after_the_update_when_samples_cross_a_multiple():
     model = mlp_qmodel(jnp.zeros(N_STATES), N_ACTIONS, (6,))
     # 8 environments, a copy every 64 samples, chunks of 32: copies at the end of chunks 2, 4.
@@ -333,6 +337,7 @@ def test_the_target_network_is_copied_after_the_update_when_samples_cross_a_mult
     np.testing.assert_array_equal(t5, p4)
 
 
+@pytest.mark.slow
 def test_the_boats_explore_jointly():
     """With probability epsilon every agent acts at random at once, not each on its own."""
     env, params = AgentsMDP(), AgentsParams()

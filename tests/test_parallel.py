@@ -16,6 +16,7 @@ from tests_helpers import (
 from dcjax import devices, dqn, parallel, sweep
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", parallel.MODES)
 def test_compile_ahead_compiles_what_run_then_uses(caplog, mode):
     trainer = small_trainer.__wrapped__(total=4000, chunk=2000)  # compiled by no other test
@@ -33,6 +34,7 @@ def test_compile_ahead_compiles_what_run_then_uses(caplog, mode):
         parallel.compile_ahead(trainer, keys, hp, mode="pmap")
 
 
+@pytest.mark.slow
 def test_sweep_sharded_over_two_devices_equals_one_device(tmp_path):
     # Three runs on two CPU devices: padded to four (two per device), the copy dropped. A
     # checkpoint written there resumes here, on one device, to the same result.

@@ -81,6 +81,7 @@ def test_capped_poisson_mean_exact():
     assert abs(float(planning.capped_poisson_mean(lam, cap)) - direct) < 1e-12
 
 
+@pytest.mark.slow
 def test_reference_values_of_the_spec():
     """spec/fisheries.md: about 13.94 (free joint), 13.88 (uniform), 14.36 (time-aware)."""
     p = multi_boat()

@@ -68,6 +68,7 @@ def test_td_policy_evaluation_recovers_q_pi(td_estimates):
     assert metrics["loss"].shape == (3, CONFIG.num_snapshots)
 
 
+@pytest.mark.slow
 def test_a_snapshot_is_the_shorter_run():
     """The parameters at 4000 samples of an 8000-sample run are the 4000-sample run's."""
     env, model, p = EndingMDP(), table(), Params()
@@ -82,6 +83,7 @@ def test_a_snapshot_is_the_shorter_run():
     assert not np.array_equal(np.asarray(a["table"][0]), np.asarray(a["table"][1]))
 
 
+@pytest.mark.slow
 def test_monte_carlo_q_matches_the_exact_values():
     env, params = EndingMDP(), Params()
     q_pi = exact_q_pi()
@@ -95,6 +97,7 @@ def test_monte_carlo_q_matches_the_exact_values():
         assert np.all(z < 4.5), (s, mean, q_pi[s], stderr)
 
 
+@pytest.mark.slow
 def test_policy_evaluation_is_deterministic():
     cfg = pe.EvaluationConfig(total_samples=2_000, train_start=200, num_envs=8, discount=GAMMA)
     run = jax.jit(pe.make_policy_evaluation(cfg, EndingMDP(), table(), Params(), policy).run)

@@ -24,6 +24,7 @@ def batch(values, n=None):
     }
 
 
+@pytest.mark.slow
 def test_add_wraps_around_and_keeps_dtypes():
     buf = replay.init(EXAMPLE, 5)
     buf = replay.add(buf, batch([0, 1, 2]))
@@ -41,6 +42,7 @@ def test_add_wraps_around_and_keeps_dtypes():
         replay.init(EXAMPLE, 0)
 
 
+@pytest.mark.slow
 def test_priorities_and_importance_weights_by_hand():
     alpha, eps, beta = 0.5, 0.0, 0.5
     buf = replay.init(EXAMPLE, 4)
@@ -86,6 +88,7 @@ def test_a_non_finite_td_error_cannot_poison_the_priorities():
     assert np.all(np.isfinite(np.asarray(w))) and np.all(np.asarray(idx) < 4)
 
 
+@pytest.mark.slow
 def test_prioritized_sampling_frequencies_match_priority_to_the_alpha():
     alpha = 0.7
     n = 100
@@ -110,6 +113,7 @@ def test_prioritized_sampling_frequencies_match_priority_to_the_alpha():
     assert chi2 < 200  # 99 degrees of freedom
 
 
+@pytest.mark.slow
 def test_sums_stay_exact_after_many_updates():
     buf = replay.init(EXAMPLE, 5000)
     buf = replay.add(buf, batch(np.zeros(4000)), 0.7)

@@ -132,6 +132,7 @@ def test_claims_faster_safe_and_frontier_domination():
     assert report_module.dominated_share(front_a, [(7.0, 3.0), (10.0, 0.0)]) == 0.5
 
 
+@pytest.mark.slow
 def test_slice_history_is_the_constant_speed_drive_seen_through_the_occlusion():
     params = cw.evaluation()
     # Ego at x = 20 (frames at 11, 14, 17, 20). A pedestrian at (25, -3) is behind the

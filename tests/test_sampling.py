@@ -18,6 +18,7 @@ def draw():
     return poisson, binomial
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("lam", [0.0, 0.7, 4.0, 9.99, 10.0, 37.5, 1470.0, 14700.0])
 def test_poisson_moments_match_numpy(draw, lam):
     poisson, _ = draw
@@ -32,6 +33,7 @@ def test_poisson_moments_match_numpy(draw, lam):
     assert abs(ref.var() - lam) < 5 * var_se + 1e-12  # the reference passes the same test
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("lam", [3.0, 25.0, 1470.0])
 def test_poisson_distribution_chi_square(draw, lam):
     poisson, _ = draw
@@ -46,6 +48,7 @@ def test_poisson_distribution_chi_square(draw, lam):
     assert stats.chi2.sf(chi2, keep.sum() - 1) > 1e-4
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "n,p", [(0, 0.5), (7, 0.3), (40, 0.2), (100, 0.5), (2000, 0.004), (150000, 0.5), (300, 0.9)]
 )
@@ -59,6 +62,7 @@ def test_binomial_moments(draw, n, p):
     assert abs(x.var() - var) < 5 * np.sqrt(2 * var**2 / x.size) + 0.05 * var + 1e-12
 
 
+@pytest.mark.slow
 def test_multinomial_sums_and_covariance():
     f = jax.jit(jax.vmap(lambda k: sampling.multinomial_equal(k, 150000, 10)))
     m = np.asarray(f(jax.random.split(jax.random.key(4), 4000))).astype(np.float64)
@@ -71,12 +75,14 @@ def test_multinomial_sums_and_covariance():
         assert abs(np.corrcoef(sample[:, 0], sample[:, 1])[0, 1] + 1 / 9) < 0.06
 
 
+@pytest.mark.slow
 def test_multinomial_one_bin_and_odd_bins():
     assert int(sampling.multinomial_equal(jax.random.key(0), 123, 1)[0]) == 123
     m = sampling.multinomial_equal(jax.random.key(0), 1001, 7)
     assert m.shape == (7,) and int(m.sum()) == 1001
 
 
+@pytest.mark.slow
 def test_same_key_same_sample_alone_or_batched():
     keys = jax.random.split(jax.random.key(5), 64)
     lam = jnp.linspace(0.0, 3000.0, 640).reshape(64, 10)
@@ -88,6 +94,7 @@ def test_same_key_same_sample_alone_or_batched():
     np.testing.assert_array_equal(np.asarray(nested).reshape(64, 10), np.asarray(batched))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sampler", ["exact", "normal"])
 def test_empty_draws_are_zero_and_sparse_multinomial_is_the_same(sampler):
     keys = jax.random.split(jax.random.key(6), 400)
@@ -112,6 +119,7 @@ def test_empty_draws_are_zero_and_sparse_multinomial_is_the_same(sampler):
     assert np.all(sparse.sum(axis=1) == np.asarray(total))
 
 
+@pytest.mark.slow
 def test_log_pmfs_against_scipy():
     k = jnp.array([0.0, 1.0, 5.0, 14.0, 16.0, 980.0, 1000.0, 1100.0, 150.0])
     lam = jnp.float32(1000.0)
@@ -149,6 +157,7 @@ def test_compact_matches_nonzero(size):
     assert (np.asarray(idx)[count:] == 0).all()
 
 
+@pytest.mark.slow
 def test_sparse_multinomial_over_several_rounds_and_nested_vmap():
     # 200 of 400 totals to spread, against a buffer of 64: four rounds of the sparse spread.
     keys = jax.random.split(jax.random.key(8), 400)
@@ -161,6 +170,7 @@ def test_sparse_multinomial_over_several_rounds_and_nested_vmap():
     assert np.all(np.asarray(dense).sum(axis=1) == np.asarray(total))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which", ["poisson", "binomial"])
 def test_each_lane_gets_its_own_sample_whichever_buffer_settles_it(which):
     # 40960 lanes: attempt 0's squeeze rejects go down four buffers (10240, 2560, 640, 192

@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from dcjax import stats
 from experiments import ablation, stability
 
@@ -26,6 +28,7 @@ def _times(method_times, n, config_of=lambda i: i // 3):
     }
 
 
+@pytest.mark.slow
 def test_a_claim_that_holds_in_one_draw_and_fails_in_the_other_is_a_flip(tmp_path):
     # Draw 1: corrections 2 s faster than everything. Draw 2: 2 s slower.
     full = {"maxsum": 10.0, "maxmin": 10.0, "dqn": 10.0}

@@ -109,6 +109,7 @@ def test_stratified_bootstrap_selects_inside_every_resample():
     assert stats.stratified_bootstrap(fastest_safe, nobody) is None
 
 
+@pytest.mark.slow
 def test_coverage_on_normal_samples_is_close_to_nominal():
     # Measured: n = 10 covers 94.3% of 2000 samples (nominal 95%; the plain percentile interval
     # 90.2%, BCa 90.0%); at n = 3 every bootstrap interval is bounded by 1 - 2 / 8 = 75%.

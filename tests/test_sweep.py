@@ -53,6 +53,7 @@ def _resume(path, trainer, seeds, hp, settings, **kw):
     )  # fmt: skip
 
 
+@pytest.mark.slow
 def test_a_resume_with_another_learning_rate_is_refused(interrupted):
     path, trainer, seeds, settings = interrupted
     hp = sweep.stack([dqn.HParams(lr=3e-3)] * 2)
@@ -60,6 +61,7 @@ def test_a_resume_with_another_learning_rate_is_refused(interrupted):
         _resume(path, trainer, seeds, hp, settings)
 
 
+@pytest.mark.slow
 def test_a_resume_with_other_seeds_is_refused(interrupted):
     path, trainer, _, settings = interrupted
     hp = sweep.stack([dqn.HParams(lr=1e-3)] * 2)
@@ -67,6 +69,7 @@ def test_a_resume_with_other_seeds_is_refused(interrupted):
         _resume(path, trainer, [7, 8], hp, settings)
 
 
+@pytest.mark.slow
 def test_a_resume_with_another_learner_config_is_refused(interrupted):
     path, _, seeds, settings = interrupted
     hp = sweep.stack([dqn.HParams(lr=1e-3)] * 2)
@@ -74,6 +77,7 @@ def test_a_resume_with_another_learner_config_is_refused(interrupted):
         _resume(path, _trainer(target_update=400), seeds, hp, settings)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "trainer, which",
     [
@@ -95,6 +99,7 @@ def test_a_resume_in_another_environment_is_refused(interrupted, trainer, which)
     )
 
 
+@pytest.mark.slow
 def test_a_resume_with_fewer_chunks_than_saved_is_refused(interrupted):
     path, trainer, seeds, settings = interrupted
     hp = sweep.stack([dqn.HParams(lr=1e-3)] * 2)
@@ -102,6 +107,7 @@ def test_a_resume_with_fewer_chunks_than_saved_is_refused(interrupted):
         _resume(path, trainer, seeds, hp, settings, num_chunks=1)
 
 
+@pytest.mark.slow
 def test_a_resume_with_the_same_settings_goes_on_and_a_new_code_version_is_reported(
     interrupted, monkeypatch
 ):
@@ -151,6 +157,7 @@ def test_a_sweep_needs_one_row_of_hparams_per_key():
         sweep.train(trainer, keys[0], three)
 
 
+@pytest.mark.slow
 def test_seeds_differ_and_a_run_is_the_same_alone_or_in_a_sweep():
     trainer = small_trainer()
     seeds, hp, _ = sweep.grid(dqn.HParams(exploration_fraction=0.2, eps_end=0.05), 3, lr=[1e-3])
@@ -169,6 +176,7 @@ def test_seeds_differ_and_a_run_is_the_same_alone_or_in_a_sweep():
     assert not np.array_equal(np.asarray(state2.params)[0], np.asarray(state2.params)[1])
 
 
+@pytest.mark.slow
 def test_a_vmapped_run_is_the_same_in_any_sweep_of_two_or_more_runs():
     # In vmap mode a seed's result does not depend on how many runs share its device (from
     # two up) or on its place among them: adding seeds to a sweep leaves the others' results
@@ -183,6 +191,7 @@ def test_a_vmapped_run_is_the_same_in_any_sweep_of_two_or_more_runs():
     assert not np.array_equal(triple[0], triple[1])
 
 
+@pytest.mark.slow
 def test_chunked_run_equals_one_program_and_resumes_identically(tmp_path):
     trainer = small_trainer(total=8000, chunk=2000)
     seeds, hp, settings = sweep.grid(dqn.HParams(lr=1e-3), 2)
@@ -252,6 +261,7 @@ def test_state_checkpoints_come_by_chunks_or_by_time(tmp_path, monkeypatch):
         assert [p.name for p in tmp_path.iterdir() if p.suffix == ".tmp"] == []
 
 
+@pytest.mark.slow
 def test_a_diverged_run_is_reported():
     trainer = small_trainer(total=4000, chunk=2000)
     seeds, hp, _ = sweep.grid(dqn.HParams(), 1, lr=[1e-3, 1e30])
@@ -273,6 +283,7 @@ def test_sweep_result_select_keeps_the_chosen_runs_in_order():
     assert part.wall_time_s == 1.5
 
 
+@pytest.mark.slow
 def test_a_shorter_budget_in_a_longer_program_is_the_shorter_run():
     """``schedule_samples`` + ``num_chunks``: the budget study runs every budget in one
     compiled program; a run of B samples there equals a program built for B samples."""
@@ -296,6 +307,7 @@ def test_a_shorter_budget_in_a_longer_program_is_the_shorter_run():
         dqn.HParams(schedule_samples=-1.0).check()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["map", "vmap"])
 def test_a_policy_only_result_holds_the_same_networks_and_no_buffer(mode):
     trainer = small_trainer(total=4000, chunk=2000)
