@@ -5,51 +5,55 @@ One *default* cell (the paper's environment and method, shared/spec/algorithms.m
 factor that changes that factor alone, and the *earlier* cell with every factor as this project
 had it before (it should reproduce the committed ``released_2019`` results in distribution).
 
-Crosswalk factors (:data:`CROSSWALK_CELLS`): the environment preset, the time-out terminal
-or bootstrapped, ``fuse_slots`` (max-sum only), the correction's ``delta_init`` and its
-weight w. Every cell trains the single-pedestrian network, evaluates its max-sum and max-min
-decompositions and trains both corrections on top of it, plus DQN where the environment (or
-how the learner sees it) changes; the paper's budgets and best schedules; everything scored on
-the evaluation configuration of the cell's own environment. Cells that share an environment
-share its single networks and DQN runs, seed by seed, so a correction factor's difference to
-the default is paired on the same frozen network.
+Crosswalk factors (:data:`experiments.ablation_cells.CROSSWALK_CELLS`): the environment preset,
+the time-out terminal or bootstrapped, ``fuse_slots`` (max-sum only), the correction's
+``delta_init`` and its weight w. Every cell trains the single-pedestrian network, evaluates its
+max-sum and max-min decompositions and trains both corrections on top of it, plus DQN where the
+environment (or how the learner sees it) changes; the paper's budgets and best schedules;
+everything scored on the evaluation configuration of the cell's own environment. Cells that
+share an environment share its single networks and DQN runs, seed by seed, so a correction
+factor's difference to the default is paired on the same frozen network.
 
-Fisheries factors (:data:`FISHERIES_CELLS`): the corrections' reward (``global_sum``,
-``global_mean``, ``individual``), ``delta_init`` and the regulariser's lambda (0 or the chosen
-value); every cell corrects the same seed's single-boat network.
+Fisheries factors (:data:`experiments.ablation_cells.FISHERIES_CELLS`): the corrections'
+reward (``global_sum``, ``global_mean``, ``individual``), ``delta_init`` and the
+regulariser's lambda (0 or the chosen value); every cell corrects the same seed's
+single-boat network.
 
 Per cell and method: success, collision and time-out rates, the time to cross, the share of
 seeds whose policy is collision-free with >= 99% success (crosswalk) or the score (fisheries),
 each as the mean over seeds with a 95% bootstrap interval, and the paired difference to the
-default cell. Writes ``DIR/ablation.json`` after every sweep (a rerun resumes), then
-``DIR/ablation.md`` and ``DIR/ablation.png``. The seed count is the preset's, fixed before any
-run (``--seeds`` is for users; committed runs use the preset).
+default cell (:mod:`experiments.ablation_report`). Writes ``DIR/ablation.json`` after every
+sweep (a rerun resumes), then ``DIR/ablation.md`` and ``DIR/ablation.png``. The seed count is
+the preset's, fixed before any run (``--seeds`` is for users; committed runs use the preset).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import time
 from pathlib import Path
 
 import jax
-import matplotlib
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from dcjax import checkpoint, distributed, dqn, stats, sweep  # noqa: E402
-from dcjax.networks import zero_params  # noqa: E402
-from envs_jax.fisheries import Fisheries, multi_boat  # noqa: E402
-from experiments import crosswalk_methods as cm  # noqa: E402
-from experiments import (
-    fisheries_f1,  # noqa: E402
-    plotting,  # noqa: E402
+from dcjax import checkpoint, distributed, dqn, sweep
+from dcjax.networks import zero_params
+from envs_jax.fisheries import Fisheries, multi_boat
+from experiments import crosswalk_methods as cm
+from experiments import fisheries_f1
+from experiments import fisheries_methods as fm
+from experiments.ablation_cells import (
+    BASE_SEED,
+    CROSSWALK_CELLS,
+    FISHERIES_CELLS,
+    PRESETS,
+    SCHEDULES,
+    crosswalk_cells,
+    fisheries_cells,
+    preset_for,
+    safe,
 )
-from experiments import fisheries_methods as fm  # noqa: E402
+from experiments.ablation_report import plot, summarise, write_md
 from experiments.common import (
     command,
     holds_out,
@@ -58,148 +62,13 @@ from experiments.common import (
     non_negative_int,
     out_dir,
     positive_int,
-    read_json,  # noqa: E402
+    read_json,
     shifted_seeds,
     use_all_cores,
     write_json,
-    write_text,
 )
-from experiments.crosswalk_problem import chosen_metrics  # noqa: E402
-from experiments.training import discard_state, run_sweep, train_and_save  # noqa: E402
-
-PRESETS = {
-    "full": {
-        "seeds": 10,
-        "single": 500_000,
-        "correction": 500_000,
-        "dqn": 1_000_000,
-        "eval_every": 20_000,
-        "episodes": 1000,
-        "learner": {},
-        "fisheries": "full",
-    },
-    "quick": {
-        "seeds": 3,
-        "single": 100_000,
-        "correction": 60_000,
-        "dqn": 200_000,
-        "eval_every": 20_000,
-        "episodes": 1000,
-        "learner": {},
-        "fisheries": "quick",
-    },
-    "tiny": {  # for tests: seconds of training
-        "seeds": 2,
-        "single": 6_000,
-        "correction": 2_000,
-        "dqn": 6_000,
-        "eval_every": 2_000,
-        "episodes": 50,
-        "learner": {"train_start": 500, "buffer_size": 8_000, "target_update": 1_000},
-        "num_envs": 4,
-        "fisheries": "tiny",
-        # Compiling is most of a tiny run (4.5 min with the earlier cell as well): the default
-        # and one factor of the method (w, which shares the default's programs), one fisheries
-        # factor. The environment factors' code path is the default's with another env.
-        "cells": ["default", "w=0.1"],
-        "fisheries_cells": ["default", "delta_init=zero"],
-    },
-}
-# The paper's best schedules (exploration fraction, final epsilon), as F5 uses them.
-SCHEDULES = {
-    "single": (0.5, 0.01),
-    "dqn": (0.5, 0.01),
-    "maxsum_correction": (0.2, 0.0),
-    "maxmin_correction": (0.0, 0.01),
-}
-
-
-@dataclasses.dataclass(frozen=True)
-class CrosswalkCell:
-    """One setting of every crosswalk factor."""
-
-    env: str = "paper"
-    timeout_terminal: bool = False
-    fuse_slots: str = "all"
-    delta_init: str = "random"
-    weight: float = 1.0
-
-    @property
-    def learning(self) -> str:
-        """The single networks and DQN runs a cell shares with every cell of the same key."""
-        return f"{self.env}{'_terminal' if self.timeout_terminal else ''}"
-
-    @property
-    def correction(self) -> cm.CorrectionSettings:
-        return cm.CorrectionSettings(self.weight, self.delta_init, self.fuse_slots)
-
-    @property
-    def fusions(self) -> tuple[str, ...]:
-        # Under max-min the two fuse_slots levels give the same values: max-sum only.
-        return ("maxsum",) if self.fuse_slots != "all" else ("maxsum", "maxmin")
-
-
-CROSSWALK_CELLS = {
-    "default": CrosswalkCell(),
-    "env=released_2019": CrosswalkCell(env="released_2019"),
-    "timeout_terminal": CrosswalkCell(timeout_terminal=True),
-    "fuse_slots=seen_plus_one": CrosswalkCell(fuse_slots="seen_plus_one"),
-    "delta_init=zero": CrosswalkCell(delta_init="zero"),
-    "w=0.1": CrosswalkCell(weight=0.1),
-    "earlier": CrosswalkCell(env="released_2019", delta_init="zero", weight=0.1),
-}
-
-
-@dataclasses.dataclass(frozen=True)
-class FisheriesCell:
-    reward: str = "global_sum"
-    delta_init: str = "random"
-    lam: float = 0.0
-
-    @property
-    def correction(self) -> fm.CorrectionSettings:
-        return fm.CorrectionSettings(self.reward, self.delta_init)
-
-
-FISHERIES_CELLS = {
-    "default": FisheriesCell(),
-    "reward=global_mean": FisheriesCell(reward="global_mean"),
-    "reward=individual": FisheriesCell(reward="individual"),
-    "delta_init=zero": FisheriesCell(delta_init="zero"),
-    f"lambda={fisheries_f1.REGULARIZATION:g}": FisheriesCell(lam=fisheries_f1.REGULARIZATION),
-    "earlier": FisheriesCell(reward="individual", delta_init="zero"),
-}
-CROSSWALK_METRICS = ("success", "crash", "timeout", "time_to_cross", "safe")
-
-
-def crosswalk_cells(preset: dict) -> list[str]:
-    """The crosswalk cells a preset runs (every one unless it lists some)."""
-    return preset.get("cells", list(CROSSWALK_CELLS))
-
-
-def fisheries_cells(preset: dict) -> list[str]:
-    return preset.get("fisheries_cells", list(FISHERIES_CELLS))
-
-
-# The ablation draws its seeds under base seed 1, clear of ``experiments.reproduce``'s base
-# seed 0: its default cell is then a second, independent draw of the claims the full run
-# measures (#8's verdict-stability table).
-BASE_SEED = 1
-
-
-def preset_for(name: str, seeds: int | None = None, base_seed: int = BASE_SEED) -> dict:
-    if name not in PRESETS:
-        raise ValueError(f"unknown preset {name!r}: one of {sorted(PRESETS)}")
-    preset = json.loads(json.dumps(PRESETS[name]))
-    if seeds is not None:
-        preset["seeds"] = seeds
-    shifted_seeds(base_seed, preset["seeds"])  # refuses a bad base seed
-    return {**preset, "select": "best", "base_seed": base_seed}
-
-
-def _safe(m: dict) -> float:
-    return float(m["crash"] == 0 and m["success"] >= 0.99)
-
+from experiments.crosswalk_problem import chosen_metrics
+from experiments.training import discard_state, run_sweep, train_and_save
 
 # --------------------------------------------------------------------------------------------
 # Training
@@ -255,7 +124,7 @@ def run(
         done[name] = {
             "method": method,
             "samples": samples,
-            "per_seed": [{**m, "safe": _safe(m)} for m in scored],
+            "per_seed": [{**m, "safe": safe(m)} for m in scored],
             "checkpoints": [str(Path(p).relative_to(out)) for p in paths],
             "wall_time_s": time.perf_counter() - t0,
         }
@@ -303,7 +172,7 @@ def run(
             per_seed = []
             for seed, lo_i in zip(run_seeds, lo, strict=True):
                 m = evaluate(jax.random.fold_in(jax.random.key(7), seed), lo_i)
-                per_seed.append({**m, "safe": _safe(m)})
+                per_seed.append({**m, "safe": safe(m)})
             done[name] = {
                 "method": fusion,
                 "samples": preset["single"],
@@ -399,184 +268,6 @@ def fisheries(out: Path, preset: dict, done: dict, run_seeds: list[int], save) -
             "wall_time_s": time.perf_counter() - t0,
         }
         save()
-
-
-# --------------------------------------------------------------------------------------------
-# Summary
-
-
-def _stat(values: list[float]) -> dict | None:
-    values = [v for v in values if v is not None]
-    return stats.mean_interval(values).to_dict() if values else None
-
-
-def _paired(a: list, b: list) -> dict | None:
-    pairs = [(x, y) for x, y in zip(a, b, strict=True) if x is not None and y is not None]
-    if len(pairs) < 2:
-        return None
-    ci = stats.paired_difference([x for x, _ in pairs], [y for _, y in pairs])
-    return {**ci.to_dict(), "excludes_zero": bool(ci.low > 0 or ci.high < 0)}
-
-
-def crosswalk_sweeps(cell_name: str) -> dict[str, str]:
-    """method -> the sweep name that holds it for a cell."""
-    cell = CROSSWALK_CELLS[cell_name]
-    names = {"single": f"single_{cell.learning}", "dqn": f"dqn_{cell.learning}"}
-    for fusion in cell.fusions:
-        names[fusion] = f"{fusion}_{cell.learning}_{cell.fuse_slots}"
-        names[f"{fusion}_correction"] = f"{fusion}_correction_{cell_name}"
-    return names
-
-
-def summarise(done: dict, preset: dict) -> dict:
-    """Per environment, cell and method: the metrics over seeds, and the paired difference of
-    each to the default cell's same method."""
-    crosswalk = {}
-    default = crosswalk_sweeps("default")
-    for cell_name in crosswalk_cells(preset):
-        rows = {}
-        for method, sweep_name in crosswalk_sweeps(cell_name).items():
-            if sweep_name not in done or method == "single":
-                continue
-            per = done[sweep_name]["per_seed"]
-            base = done.get(default.get(method, ""), {}).get("per_seed")
-            row = {}
-            for metric in CROSSWALK_METRICS:
-                values = [p[metric] for p in per]
-                row[metric] = _stat(values)
-                if base is not None and cell_name != "default":
-                    row[f"{metric}_vs_default"] = _paired(values, [p[metric] for p in base])
-            rows[method] = row
-        crosswalk[cell_name] = rows
-    fish = {}
-    base = done.get("fisheries_default", {}).get("per_seed")
-    for name in fisheries_cells(preset):
-        entry = done.get(f"fisheries_{name}")
-        if entry is None:
-            continue
-        scores = [p["score"] for p in entry["per_seed"]]
-        fish[name] = {"score": _stat(scores)}
-        if base is not None and name != "default":
-            fish[name]["score_vs_default"] = _paired(scores, [p["score"] for p in base])
-    return {"crosswalk": crosswalk, "fisheries": fish}
-
-
-def _ci(d: dict | None, scale: float = 1.0, digits: int = 1) -> str:
-    if d is None:
-        return "–"
-    e, lo, hi = (scale * d[k] for k in ("estimate", "low", "high"))
-    if not np.isfinite(lo):
-        return f"{e:.{digits}f}"
-    return f"{e:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
-
-
-def _delta(d: dict | None, scale: float = 1.0, digits: int = 1) -> str:
-    if d is None:
-        return "–"
-    e, lo, hi = (scale * d[k] for k in ("estimate", "low", "high"))
-    mark = " **≠0**" if d["excludes_zero"] else ""
-    return f"{e:+.{digits}f} [{lo:+.{digits}f}, {hi:+.{digits}f}]{mark}"
-
-
-def write_md(payload: dict, path: Path) -> None:
-    preset = payload["settings"]["preset"]
-    s = payload["summary"]
-    lines = [
-        "# Ablation: what each difference from the paper does",
-        "",
-        f"Preset `{payload['settings']['preset_name']}`: {preset['seeds']} seeds per cell; "
-        f"crosswalk single network {preset['single']:,} samples, corrections "
-        f"{preset['correction']:,}, DQN {preset['dqn']:,}; {preset['episodes']} evaluation "
-        "episodes of the cell's own environment. Mean over seeds [95% bootstrap interval]; "
-        "Δ: the paired difference to the default cell's same method (same seeds, and for a "
-        "correction factor the same frozen single network), **≠0** where its interval excludes "
-        "zero. Rates in %.",
-        "",
-        "## Crosswalk",
-        "",
-        "| cell | method | success | Δ success | collisions | Δ collisions | time-outs "
-        "| time to cross (s) | Δ time (s) | safe seeds | Δ safe |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for cell, rows in s["crosswalk"].items():
-        for method, r in rows.items():
-            lines.append(
-                f"| {cell} | {cm.LABELS.get(method, method)} | {_ci(r['success'], 100)} | "
-                f"{_delta(r.get('success_vs_default'), 100)} | {_ci(r['crash'], 100)} | "
-                f"{_delta(r.get('crash_vs_default'), 100)} | {_ci(r['timeout'], 100)} | "
-                f"{_ci(r['time_to_cross'], 1, 2)} | "
-                f"{_delta(r.get('time_to_cross_vs_default'), 1, 2)} | "
-                f"{_ci(r['safe'], 100, 0)} | {_delta(r.get('safe_vs_default'), 100, 0)} |"
-            )
-    lines += [
-        "",
-        "## Fisheries (max-sum correction)",
-        "",
-        "| cell | score | Δ score |",
-        "|---|---|---|",
-    ]
-    for cell, r in s["fisheries"].items():
-        lines.append(
-            f"| {cell} | {_ci(r['score'], 1, 2)} | {_delta(r.get('score_vs_default'), 1, 2)} |"
-        )
-    if "wall_time_s" in payload:
-        lines += [
-            "",
-            f"Wall time of the invocation that finished it: {payload['wall_time_s'] / 60:.1f} "
-            "min (a resumed run's earlier invocations are not counted).",
-        ]
-    write_text(path, "\n".join(lines) + "\n")
-
-
-def plot(payload: dict, path: Path) -> None:
-    """Forest plot: each factor's paired effect on the corrections' success rate (crosswalk)
-    and on the fisheries score."""
-    s = payload["summary"]
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.6))
-    ax = axes[0]
-    rows = []
-    for cell, methods in s["crosswalk"].items():
-        for method in ("maxsum_correction", "maxmin_correction", "dqn"):
-            d = methods.get(method, {}).get("success_vs_default")
-            if d is not None:
-                rows.append((f"{cell}: {cm.LABELS[method]}", d))
-    for i, (_, d) in enumerate(rows):
-        colour = "#d9822b" if d["excludes_zero"] else "#7a7a7a"
-        ax.errorbar(
-            100 * d["estimate"],
-            i,
-            xerr=[[100 * (d["estimate"] - d["low"])], [100 * (d["high"] - d["estimate"])]],
-            fmt="o",
-            color=colour,
-            capsize=3,
-        )
-    ax.set_yticks(range(len(rows)), [r[0] for r in rows], fontsize=7)
-    ax.axvline(0, color="k", lw=0.8)
-    ax.set_xlabel("success rate, paired difference to the default cell (points)")
-    ax.set_title("Crosswalk", fontsize=10)
-    ax = axes[1]
-    fish = [
-        (k, v["score_vs_default"]) for k, v in s["fisheries"].items() if "score_vs_default" in v
-    ]
-    fish = [(k, d) for k, d in fish if d is not None]
-    for i, (_, d) in enumerate(fish):
-        colour = "#d9822b" if d["excludes_zero"] else "#7a7a7a"
-        ax.errorbar(
-            d["estimate"],
-            i,
-            xerr=[[d["estimate"] - d["low"]], [d["high"] - d["estimate"]]],
-            fmt="o",
-            color=colour,
-            capsize=3,
-        )
-    ax.set_yticks(range(len(fish)), [k for k, _ in fish], fontsize=8)
-    ax.axvline(0, color="k", lw=0.8)
-    ax.set_xlabel("score, paired difference to the default cell")
-    ax.set_title("Fisheries: max-sum correction", fontsize=10)
-    seeds = payload["settings"]["preset"]["seeds"]
-    fig.suptitle(f"Ablation: 95% intervals over {seeds} seeds (orange: excludes zero)", fontsize=10)
-    fig.tight_layout()
-    plotting.save(fig, path, dpi=120)
 
 
 @command

@@ -15,7 +15,7 @@ import numpy as np
 
 from dcjax import stats
 from experiments import (
-    ablation,
+    ablation_report,
     budget,
     claims,
     crosswalk_pareto,
@@ -559,11 +559,11 @@ def ablation_section(out: Path) -> list[str]:
         "| factor | method | " + " | ".join(f"Δ {name}" for _, name, *_ in ABLATION_METRICS) + " |",
         "|---|---|" + "---|" * len(ABLATION_METRICS),
     ]
-    shared = ablation.crosswalk_sweeps("default")
+    shared = ablation_report.crosswalk_sweeps("default")
     for cell, methods in summary["crosswalk"].items():
         if cell == "default":
             continue
-        own = ablation.crosswalk_sweeps(cell)
+        own = ablation_report.crosswalk_sweeps(cell)
         for method, row in methods.items():
             if own.get(method) == shared.get(method):  # the default's own runs: Δ = 0
                 continue

@@ -20,7 +20,7 @@ import argparse
 from pathlib import Path
 
 from dcjax import distributed, stats
-from experiments import ablation
+from experiments import ablation_report
 from experiments import crosswalk_methods as cm
 from experiments.common import read_json, shifted_seeds, write_json, write_text
 from experiments.report import f2_claims
@@ -29,7 +29,7 @@ from experiments.report import f2_claims
 def ablation_runs(payload: dict, cell: str = "default") -> dict[str, list[dict]]:
     """The per-seed records of an ablation cell as F2-style runs (one schedule group)."""
     runs = {}
-    for method, sweep_name in ablation.crosswalk_sweeps(cell).items():
+    for method, sweep_name in ablation_report.crosswalk_sweeps(cell).items():
         entry = payload["sweeps"].get(sweep_name)
         if entry is None or method == "single":
             continue

@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from experiments import ablation
+from experiments import ablation, ablation_report
 
 pytestmark = pytest.mark.slow
 
@@ -51,7 +51,7 @@ def test_every_cell_and_its_pairing(tiny):
             if cell_name != "default":
                 assert row["success_vs_default"] is not None, (cell_name, method)
     # Correction factors reuse the default's single networks: the same checkpoints.
-    names = ablation.crosswalk_sweeps
+    names = ablation_report.crosswalk_sweeps
     for cell_name in ("delta_init=zero", "w=0.1", "fuse_slots=seen_plus_one"):
         assert names(cell_name)["single"] == names("default")["single"]
     assert names("env=released_2019")["single"] != names("default")["single"]

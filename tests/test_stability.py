@@ -5,7 +5,7 @@ import json
 import pytest
 
 from dcjax import stats
-from experiments import ablation, stability
+from experiments import ablation_report, stability
 
 
 def _run(crash, time_to_cross, success=1.0, config=0, seed=0):
@@ -39,7 +39,7 @@ def test_a_claim_that_holds_in_one_draw_and_fails_in_the_other_is_a_flip(tmp_pat
     pareto = {"methods": _times(full, 9), "settings": {"preset": {"base_seed": 0}}}
     (tmp_path / "full" / "pareto.json").write_text(json.dumps(pareto))
     sweeps = {}
-    for method, sweep_name in ablation.crosswalk_sweeps("default").items():
+    for method, sweep_name in ablation_report.crosswalk_sweeps("default").items():
         if method != "single":
             sweeps[sweep_name] = {
                 "per_seed": [_run(0.0, second[method] + 0.01 * i) for i in range(10)]
