@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import functools
+import hashlib
 import inspect
 import json
 import os
@@ -279,6 +280,26 @@ def cpu_model() -> dict:
             return _parse_cpuinfo(f.read())
     except OSError:
         return {}
+
+
+def cpu_fingerprint(text: str | None = None) -> str:
+    """A short hash of the CPU's model and every feature flag (``/proc/cpuinfo``, or
+    ``text``), and of the platform: the same on machines whose CPUs XLA compiles alike.
+    Without /proc/cpuinfo, the platform's processor name stands in."""
+    if text is None:
+        try:
+            with open("/proc/cpuinfo") as f:
+                text = f.read()
+        except OSError:
+            text = ""
+    first = text.split("\n\n", 1)[0]
+    fields = dict(
+        (k.strip(), v.strip()) for k, _, v in (line.partition(":") for line in first.splitlines())
+    )
+    parts = [platform.machine(), platform.processor()]
+    parts += [fields.get(k, "") for k in ("model name", "cpu family", "model")]
+    parts.append(" ".join(sorted(fields.get("flags", "").split())))
+    return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:16]
 
 
 def _parse_cpuinfo(text: str) -> dict:

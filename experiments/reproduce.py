@@ -19,6 +19,7 @@ Presets: ``full`` (the paper's budgets), ``--quick`` (minutes, reduced budgets a
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
@@ -36,6 +37,7 @@ from experiments import (
 )
 from experiments.common import (
     command,
+    cpu_fingerprint,
     holds_out,
     join_processes,
     non_negative_int,
@@ -54,6 +56,18 @@ STAGES = ("f1", "f2", "f3", "f4", "f5")
 # (each is several programs to compile); tiny keeps them so that the tests cover them.
 EXTENSIONS = {"full": True, "quick": False, "tiny": True}
 PRESETS = ("full", "quick", "tiny")
+
+
+def shared_compile_cache() -> Path:
+    """The default compile cache, shared by every results folder of this user on this CPU:
+    ``$DCJAX_COMPILE_CACHE``, else ``$XDG_CACHE_HOME/dcjax`` (``~/.cache/dcjax``), in a folder
+    named by the JAX version and the CPU (:func:`experiments.common.cpu_fingerprint`). XLA
+    compiles for the CPU it runs on, so programs compiled on another CPU, or by another JAX,
+    are never loaded; a cached program gives the same results as a fresh compilation."""
+    root = os.environ.get("DCJAX_COMPILE_CACHE")
+    if not root:
+        root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "dcjax"
+    return Path(root) / f"jax-{jax.__version__}-{cpu_fingerprint()}"
 
 
 def enable_compile_cache(path: Path) -> None:
@@ -80,8 +94,8 @@ def run(
     schedule_seeds: int | None = None,
 ) -> Path:
     """Run (or resume) F1-F5 into ``out`` and write the report. ``compile_cache``: True for
-    ``out/jax_cache``, a folder, or False. ``select``: which network of every trained run is
-    kept, saved and scored (``experiments.training.SELECTIONS``). ``env``: the crosswalk
+    :func:`shared_compile_cache`, a folder, or False. ``select``: which network of every trained
+    run is kept, saved and scored (``experiments.training.SELECTIONS``). ``env``: the crosswalk
     environment preset of F2-F5 (``envs_jax.crosswalk.ENVS``). ``base_seed`` shifts every
     training and evaluation seed (the sampled schedules stay); ``seeds`` overrides the seed
     counts of F1 and F5, ``schedule_seeds`` the seeds per schedule of F2."""
@@ -91,7 +105,8 @@ def run(
     cw.env_facts(env)
     out.mkdir(parents=True, exist_ok=True)
     if compile_cache:
-        enable_compile_cache(out / "jax_cache" if compile_cache is True else Path(compile_cache))
+        cache = shared_compile_cache() if compile_cache is True else Path(compile_cache)
+        enable_compile_cache(cache)
     log_path = out / "reproduce.json"
     log = read_json(log_path) if log_path.exists() else {}
     settings = {
@@ -166,7 +181,8 @@ def main(argv=None) -> None:
         "--compile-cache",
         type=Path,
         default=None,
-        help="where compiled programs are kept (default DIR/jax_cache)",
+        help="where compiled programs are kept (default: one cache per CPU and JAX version, "
+        "shared by every results folder: $DCJAX_COMPILE_CACHE, else ~/.cache/dcjax)",
     )
     parser.add_argument(
         "--no-compile-cache", action="store_true", help="do not keep compiled programs"

@@ -2,11 +2,16 @@
 every command calls first), so a run started by a command and resumed here, or compared with
 one here, rounds the same way."""
 
+import os
+import tempfile
 from collections import Counter
 
 from dcjax import devices
 
 devices.use_cpu_cores(1)
+# The commands' shared compile cache (experiments.reproduce.shared_compile_cache) goes to a
+# folder of this test session, not the user's, also for the commands run as subprocesses.
+os.environ.setdefault("DCJAX_COMPILE_CACHE", tempfile.mkdtemp(prefix="dcjax-test-cache-"))
 
 # The longest file first: test_reproduce.py's fixture runs the whole pipeline twice (4-7
 # minutes, most of the suite's critical path), so it should start at once, beside the rest.

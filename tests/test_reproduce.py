@@ -345,3 +345,24 @@ def test_claims_over_budgets_and_frontiers():
     share = report_module.frontier_share
     assert claims.dominates("a over b", "yes", a, b, share).verdict == stats.HOLDS
     assert claims.dominates("b over a", "yes", b, a, share).verdict == stats.DOES_NOT_HOLD
+
+
+def test_the_shared_compile_cache_is_one_folder_per_cpu_and_jax_version(tmp_path, monkeypatch):
+    from experiments import common, reproduce
+
+    monkeypatch.setenv("DCJAX_COMPILE_CACHE", str(tmp_path / "mine"))
+    path = reproduce.shared_compile_cache()
+    assert path.parent == tmp_path / "mine"
+    assert path.name == f"jax-{jax.__version__}-{common.cpu_fingerprint()}"
+    monkeypatch.delenv("DCJAX_COMPILE_CACHE")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert reproduce.shared_compile_cache().parent == tmp_path / "xdg" / "dcjax"
+    # Another feature flag or model is another CPU to XLA: another folder.
+    base = "model name\t: AMD EPYC\ncpu family\t: 25\nmodel\t: 1\nflags\t: sse avx avx2\n"
+    assert common.cpu_fingerprint(base) == common.cpu_fingerprint(
+        base + "\nprocessor\t: 1\nflags\t: sse\n"
+    )
+    assert common.cpu_fingerprint(base) != common.cpu_fingerprint(
+        base.replace("avx2", "avx2 avx512f")
+    )
+    assert common.cpu_fingerprint(base) != common.cpu_fingerprint(base.replace(": 1", ": 17"))
