@@ -34,7 +34,7 @@ from experiments.common import (
     use_all_cores,
     write_json,
 )
-from experiments.crosswalk_pareto import representative  # noqa: E402
+from experiments.frontier import representative  # noqa: E402
 
 METHODS = ("dqn", "maxsum_correction", "maxmin_correction")
 # Beyond the paper, shown when F2 has it. Its curve counts the correction's samples; its

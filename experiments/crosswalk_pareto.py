@@ -21,7 +21,7 @@ The paper does not state how many configurations it sampled; the full preset sam
 and trains each with 3 seeds (``schedule_seeds``): each (schedule, seed) run is a point.
 
 "Safe" (:func:`fastest_safe`) is no collision in the evaluation episodes *and* at least 99%
-success (``SAFE``); the paper's criterion, no collision only, is ``criterion="paper"``. A
+success (``frontier.SAFE``); the paper's criterion, no collision only, is ``criterion="paper"``. A
 policy that waits until the time-out is then not safe by the first.
 """
 
@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import time
 from pathlib import Path
 
@@ -47,7 +46,7 @@ from dcjax.evaluate import make_evaluator  # noqa: E402
 from dcjax.networks import zero_params  # noqa: E402
 from envs_jax import crosswalk as cw  # noqa: E402
 from experiments import crosswalk_methods as cm  # noqa: E402
-from experiments import plotting  # noqa: E402
+from experiments import frontier, plotting  # noqa: E402
 from experiments.common import (
     command,
     holds_out,
@@ -171,66 +170,6 @@ def _curve(metrics: dict, i: int) -> dict:
     }
 
 
-# --------------------------------------------------------------------------------------------
-# Pareto analysis: minimise (time to cross, collision rate)
-
-
-def pareto_front(points: list[tuple[float, float]]) -> list[int]:
-    """Indices of the non-dominated points, fastest first. A point dominates another if it is
-    no worse in both objectives and better in one (the paper's definition)."""
-    order = sorted(range(len(points)), key=lambda i: (points[i][0], points[i][1]))
-    front, best_crash = [], math.inf
-    for i in order:
-        if points[i][1] < best_crash:
-            front.append(i)
-            best_crash = points[i][1]
-    return front
-
-
-def _point(run: dict) -> tuple[float, float] | None:
-    if run["time_to_cross"] is None:  # never crossed: no time to report
-        return None
-    return run["time_to_cross"], 100.0 * run["crash"]
-
-
-SAFE = 0.99  # the least success rate of a safe policy (besides no collision at all)
-CRITERIA = ("safe", "paper")
-
-
-def is_safe(run: dict, criterion: str = "safe") -> bool:
-    """No collision in the evaluation episodes; with ``"safe"`` also >= 99% success."""
-    if criterion not in CRITERIA:
-        raise ValueError(f"invalid criterion={criterion!r}: one of {CRITERIA}")
-    ok = run["crash"] == 0 and run["time_to_cross"] is not None
-    return ok and (criterion == "paper" or run["success"] >= SAFE)
-
-
-def fastest_safe(runs: list[dict], criterion: str = "safe") -> dict | None:
-    """The fastest safe policy (:func:`is_safe`), or None."""
-    safe = [r for r in runs if is_safe(r, criterion)]
-    return min(safe, key=lambda r: r["time_to_cross"]) if safe else None
-
-
-def time_with_timeouts(run: dict, timeout_s: float) -> float | None:
-    """The mean time to cross with every timed-out episode counted at the time-out's
-    duration (over the episodes that did not end in a collision)."""
-    s, u = run["success"], run["timeout"]
-    if s + u == 0:
-        return None
-    t = 0.0 if run["time_to_cross"] is None else run["time_to_cross"]
-    return (s * t + u * timeout_s) / (s + u)
-
-
-def representative(runs: list[dict]) -> tuple[dict, bool]:
-    """The fastest safe policy; if none is safe, the one with the fewest collisions (then the
-    fastest). Returns (run, safe)."""
-    best = fastest_safe(runs)
-    if best is not None:
-        return best, True
-    key = lambda r: (r["crash"], r["time_to_cross"] if r["time_to_cross"] is not None else 1e9)
-    return min(runs, key=key), False
-
-
 def summary(methods: dict, timeout_s: float = 20.0) -> dict:
     """Per method: the fastest safe time (ours, by both criteria; paper's), its
     hyperparameters, the frontier. ``timeout_s``: the evaluation time-out in seconds."""
@@ -239,24 +178,24 @@ def summary(methods: dict, timeout_s: float = 20.0) -> dict:
         if name == "single":
             continue
         runs = entry["runs"]
-        best = fastest_safe(runs)
-        paper_best = fastest_safe(runs, "paper")
-        pts = [_point(r) for r in runs]
+        best = frontier.fastest_safe(runs)
+        paper_best = frontier.fastest_safe(runs, "paper")
+        pts = [frontier.point(r) for r in runs]
         valid = [i for i, p in enumerate(pts) if p is not None]
-        front = [valid[j] for j in pareto_front([pts[i] for i in valid])]
+        front = [valid[j] for j in frontier.pareto_front([pts[i] for i in valid])]
         out[name] = {
             "fastest_safe_time": None if best is None else best["time_to_cross"],
             "fastest_safe_config": None if best is None else best["config"],
             "fastest_safe_seed": None if best is None else best["seed"],
             "fastest_safe_time_with_timeouts": None
             if best is None
-            else time_with_timeouts(best, timeout_s),
+            else frontier.time_with_timeouts(best, timeout_s),
             "fastest_paper_safe_time": None if paper_best is None else paper_best["time_to_cross"],
-            "paper_safe_policies": sum(is_safe(r, "paper") for r in runs),
+            "paper_safe_policies": sum(frontier.is_safe(r, "paper") for r in runs),
             "best_hparams": None
             if best is None
             else {k: best[k] for k in ("exploration_fraction", "eps_end")},
-            "safe_policies": sum(is_safe(r) for r in runs),
+            "safe_policies": sum(frontier.is_safe(r) for r in runs),
             "policies": len(runs),
             "min_crash": min(r["crash"] for r in runs),
             "frontier": [{"config": runs[i]["config"], "point": pts[i]} for i in front],
@@ -310,7 +249,7 @@ def run(
                 "preset_name": preset_name,
                 "search": {k: list(v) for k, v in SEARCH.items()},
                 "search_seed": SEARCH_SEED,
-                "safe": f"no collision and success >= {SAFE}",
+                "safe": f"no collision and success >= {frontier.SAFE}",
                 "timeout_s": timeout_s,
                 "num_envs": preset.get("num_envs", cm.NUM_ENVS),
                 "evaluation": f"evaluation configuration, {preset['episodes']} episodes, greedy",
@@ -550,19 +489,23 @@ def plot(payload: dict, path: Path) -> None:
         for name, label, colour in groups:
             if name not in methods:
                 continue
-            pts = [p for p in (_point(r) for r in methods[name]["runs"]) if p is not None]
+            pts = [p for p in (frontier.point(r) for r in methods[name]["runs"]) if p is not None]
             if not pts:
                 continue
             x, y = np.array(pts).T
             ax.scatter(x, y, s=18, color=colour, alpha=0.55)
-            front = [pts[i] for i in pareto_front(pts)]
+            front = [pts[i] for i in frontier.pareto_front(pts)]
             fx, fy = np.array(front).T
             ax.step(fx, fy, where="post", color=colour, lw=1.8, label=label)
             paper = PAPER_FASTEST_SAFE.get(name)
             if paper is not None:
                 ax.scatter([paper], [0], marker="*", s=110, color=colour, edgecolor="black", lw=0.5)
         if prior == "controller" and "controller" in methods:
-            pts = [p for p in (_point(r) for r in methods["controller"]["runs"]) if p is not None]
+            pts = [
+                p
+                for p in (frontier.point(r) for r in methods["controller"]["runs"])
+                if p is not None
+            ]
             x, y = np.mean(np.array(pts), axis=0)
             ax.scatter([x], [y], marker="X", s=90, color="black", label=cm.LABELS["controller"])
         ax.set_title(

@@ -38,8 +38,8 @@ from experiments.common import (
     use_all_cores,
     write_json,
 )
-from experiments.crosswalk_pareto import representative  # noqa: E402
 from experiments.crosswalk_problem import HISTORY  # noqa: E402
+from experiments.frontier import representative  # noqa: E402
 
 METHODS = ("dqn", "maxsum", "maxmin", "maxsum_correction", "maxmin_correction")
 EGO_SPEED = 6.0

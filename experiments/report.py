@@ -22,6 +22,7 @@ from experiments import (
     fisheries_f1,
 )
 from experiments import crosswalk_methods as cm
+from experiments import frontier as pareto
 from experiments.common import (
     machine,
     read_json,
@@ -63,8 +64,8 @@ def dominated_share(front_a: list, front_b: list) -> float:
 
 def frontier(runs: list[dict]) -> list[tuple[float, float]]:
     """The (time to cross, collision %) points of a method's Pareto frontier."""
-    pts = [p for p in (crosswalk_pareto._point(r) for r in runs) if p is not None]
-    return [pts[i] for i in crosswalk_pareto.pareto_front(pts)]
+    pts = [p for p in (pareto.point(r) for r in runs) if p is not None]
+    return [pts[i] for i in pareto.pareto_front(pts)]
 
 
 def frontier_share(runs_a: list[dict], runs_b: list[dict]) -> float:
@@ -198,7 +199,7 @@ def f2_claims(payload: dict) -> list[claims.Claim]:
     out = []
     for a, b, paper in F2_FASTER:
         text = f"fastest safe {cm.LABELS[a]} faster than {cm.LABELS[b]}"
-        out.append(claims.faster_safe(text, paper, runs[a], runs[b], crosswalk_pareto.fastest_safe))
+        out.append(claims.faster_safe(text, paper, runs[a], runs[b], pareto.fastest_safe))
     for a, b in F2_DOMINATES:
         text = f"{cm.LABELS[a]} frontier dominates {cm.LABELS[b]}'s"
         out.append(claims.dominates(text, "yes", runs[a], runs[b], frontier_share))
@@ -227,7 +228,7 @@ def f2_section(out: Path, smoke: bool = False) -> list[str]:
     ]
     for name in ("dqn", "maxsum", "maxsum_correction", "maxmin", "maxmin_correction"):
         m = s[name]
-        best = crosswalk_pareto.fastest_safe(payload["methods"][name]["runs"])
+        best = pareto.fastest_safe(payload["methods"][name]["runs"])
         run = "–" if best is None else f"schedule {best['config']}, seed {best['seed']}"
         lines.append(
             f"| {cm.LABELS[name]} | {_fmt(m['fastest_safe_time'])} | "
@@ -240,7 +241,7 @@ def f2_section(out: Path, smoke: bool = False) -> list[str]:
     lines += [
         "",
         f"Safe = no collision in the evaluation episodes and at least "
-        f"{100 * crosswalk_pareto.SAFE:.0f}% success; the paper's criterion (no collision "
+        f"{100 * pareto.SAFE:.0f}% success; the paper's criterion (no collision "
         "only) is shown beside it. The time to cross averages the successful episodes (the "
         "paper's way); \"with time-outs\" counts every timed-out episode at the time-out's "
         f"{timeout_s:g} s.",
@@ -400,7 +401,7 @@ def ext_claims(pareto: dict, budget_payload: dict | None) -> list[claims.Claim]:
                     "–",
                     runs["controller_correction"],
                     runs[b],
-                    crosswalk_pareto.fastest_safe,
+                    pareto.fastest_safe,
                 )
             )
     if budget_payload is None:

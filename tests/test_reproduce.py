@@ -18,7 +18,7 @@ import pytest
 
 from dcjax import checkpoint
 from envs_jax import crosswalk as cw
-from experiments import crosswalk_curves, crosswalk_pareto, policy_slices
+from experiments import crosswalk_curves, crosswalk_pareto, frontier, policy_slices
 from experiments import report as report_module
 from experiments.crosswalk_methods import load_q
 
@@ -43,24 +43,24 @@ def _run(config, crash, time_to_cross, success=None, seed=None):
 def test_pareto_front_keeps_the_non_dominated_points_fastest_first():
     points = [(10.0, 2.0), (9.0, 5.0), (11.0, 0.0), (12.0, 0.0), (9.5, 5.0), (10.0, 3.0)]
     # (9, 5) fastest; (9.5, 5) is dominated by it; (10, 2) beats (10, 3); (11, 0) beats (12, 0).
-    assert crosswalk_pareto.pareto_front(points) == [1, 0, 2]
-    assert crosswalk_pareto.pareto_front([]) == []
+    assert frontier.pareto_front(points) == [1, 0, 2]
+    assert frontier.pareto_front([]) == []
 
 
 def test_fastest_safe_and_the_representative_when_none_is_safe():
     runs = [_run(0, 0.0, 11.0), _run(1, 0.01, 8.0), _run(2, 0.0, 10.5), _run(3, 0.0, None)]
-    assert crosswalk_pareto.fastest_safe(runs)["config"] == 2
-    assert crosswalk_pareto.representative(runs) == (runs[2], True)
+    assert frontier.fastest_safe(runs)["config"] == 2
+    assert frontier.representative(runs) == (runs[2], True)
     unsafe = [_run(0, 0.02, 9.0), _run(1, 0.01, 12.0), _run(2, 0.01, 11.0)]
-    assert crosswalk_pareto.fastest_safe(unsafe) is None
-    assert crosswalk_pareto.representative(unsafe) == (unsafe[2], False)
+    assert frontier.fastest_safe(unsafe) is None
+    assert frontier.representative(unsafe) == (unsafe[2], False)
     # A policy that waits: no collision, 45% success. Safe by the paper's criterion only.
     waits = [_run(0, 0.0, 21.1, success=0.45), _run(1, 0.0, 12.0, success=0.99)]
-    assert crosswalk_pareto.fastest_safe(waits)["config"] == 1
-    assert crosswalk_pareto.fastest_safe(waits[:1]) is None
-    assert crosswalk_pareto.fastest_safe(waits[:1], "paper")["config"] == 0
+    assert frontier.fastest_safe(waits)["config"] == 1
+    assert frontier.fastest_safe(waits[:1]) is None
+    assert frontier.fastest_safe(waits[:1], "paper")["config"] == 0
     # Time-outs counted at 20 s: (0.45 * 21.1 + 0.55 * 20) / 1.0.
-    assert crosswalk_pareto.time_with_timeouts(waits[0], 20.0) == pytest.approx(20.495)
+    assert frontier.time_with_timeouts(waits[0], 20.0) == pytest.approx(20.495)
 
 
 def test_search_draws_the_papers_ranges_reproducibly():
@@ -87,7 +87,7 @@ def test_claims_faster_safe_and_frontier_domination():
     from dcjax import stats
     from experiments import claims
 
-    fastest = crosswalk_pareto.fastest_safe
+    fastest = frontier.fastest_safe
     # Three schedules, three seeds each; every correction run is safe and about 2 s faster.
     corr = [
         _run(k, 0.0, 8.4 + 0.1 * s + 0.2 * k, seed=3 * k + s) for k in range(3) for s in range(3)
