@@ -34,6 +34,7 @@ from experiments import (
     fisheries_f1,
     policy_slices,
     report,
+    report_claims,
 )
 from experiments.common import (
     command,
@@ -147,7 +148,7 @@ def run(
         entry["wall_time_s"] += time.perf_counter() - t0
         entry["done"] = True
         write_json(log_path, log)
-    write_json(out / "claims.json", {"settings": settings, "claims": report.all_claims(out)})
+    write_json(out / "claims.json", {"settings": settings, "claims": report_claims.all_claims(out)})
     report_path = out / "report.md"
     write_text(report_path, report.render_report(out, log))
     return report_path

@@ -23,7 +23,7 @@ from dcjax import distributed, stats
 from experiments import ablation_report
 from experiments import crosswalk_methods as cm
 from experiments.common import read_json, shifted_seeds, write_json, write_text
-from experiments.report import f2_claims
+from experiments.report_claims import f2_claims
 
 
 def ablation_runs(payload: dict, cell: str = "default") -> dict[str, list[dict]]:

@@ -18,7 +18,7 @@ import pytest
 
 from dcjax import checkpoint
 from envs_jax import crosswalk as cw
-from experiments import crosswalk_curves, crosswalk_pareto, frontier, policy_slices
+from experiments import crosswalk_curves, crosswalk_pareto, frontier, policy_slices, report_claims
 from experiments import report as report_module
 from experiments.crosswalk_methods import load_q
 
@@ -128,8 +128,8 @@ def test_claims_faster_safe_and_frontier_domination():
     rarer_claim = claims.faster_safe("rarer", "", rarer, single_ref, fastest)
     assert rarer_claim.verdict == stats.INCONCLUSIVE
     front_a = [(8.0, 1.0), (9.0, 0.0)]
-    assert report_module.dominated_share(front_a, [(8.5, 1.0), (10.0, 0.0)]) == 1.0
-    assert report_module.dominated_share(front_a, [(7.0, 3.0), (10.0, 0.0)]) == 0.5
+    assert report_claims.dominated_share(front_a, [(8.5, 1.0), (10.0, 0.0)]) == 1.0
+    assert report_claims.dominated_share(front_a, [(7.0, 3.0), (10.0, 0.0)]) == 0.5
 
 
 @pytest.mark.slow
@@ -342,7 +342,7 @@ def test_claims_over_budgets_and_frontiers():
     # Frontier dominance, resampled: a's single point beats every point of b's.
     a = [_run(k, 0.0, 8.0 + 0.1 * k) for k in range(3)]
     b = [_run(k, 0.01, 10.0 + k) for k in range(3)]
-    share = report_module.frontier_share
+    share = report_claims.frontier_share
     assert claims.dominates("a over b", "yes", a, b, share).verdict == stats.HOLDS
     assert claims.dominates("b over a", "yes", b, a, share).verdict == stats.DOES_NOT_HOLD
 
