@@ -21,11 +21,11 @@ from experiments import (
     fisheries_f1,
 )
 from experiments import crosswalk_methods as cm
-from experiments import frontier as pareto
 from experiments.common import (
     machine,
     read_json,
 )
+from experiments.frontier import SAFE, fastest_safe
 from experiments.report_claims import (
     ext_claims,
     f1_claims,
@@ -155,7 +155,7 @@ def f2_section(out: Path, smoke: bool = False) -> list[str]:
     ]
     for name in ("dqn", "maxsum", "maxsum_correction", "maxmin", "maxmin_correction"):
         m = s[name]
-        best = pareto.fastest_safe(payload["methods"][name]["runs"])
+        best = fastest_safe(payload["methods"][name]["runs"])
         run = "–" if best is None else f"schedule {best['config']}, seed {best['seed']}"
         lines.append(
             f"| {cm.LABELS[name]} | {_fmt(m['fastest_safe_time'])} | "
@@ -168,7 +168,7 @@ def f2_section(out: Path, smoke: bool = False) -> list[str]:
     lines += [
         "",
         f"Safe = no collision in the evaluation episodes and at least "
-        f"{100 * pareto.SAFE:.0f}% success; the paper's criterion (no collision "
+        f"{100 * SAFE:.0f}% success; the paper's criterion (no collision "
         "only) is shown beside it. The time to cross averages the successful episodes (the "
         "paper's way); \"with time-outs\" counts every timed-out episode at the time-out's "
         f"{timeout_s:g} s.",

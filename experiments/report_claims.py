@@ -8,8 +8,8 @@ from pathlib import Path
 
 from experiments import budget, claims, fisheries_f1
 from experiments import crosswalk_methods as cm
-from experiments import frontier as pareto
 from experiments.common import read_json
+from experiments.frontier import fastest_safe, pareto_front, point
 
 # F2's claims: (method, reference, the paper's fastest safe times) and frontier dominance.
 F2_FASTER = (
@@ -39,8 +39,8 @@ def dominated_share(front_a: list, front_b: list) -> float:
 
 def frontier(runs: list[dict]) -> list[tuple[float, float]]:
     """The (time to cross, collision %) points of a method's Pareto frontier."""
-    pts = [p for p in (pareto.point(r) for r in runs) if p is not None]
-    return [pts[i] for i in pareto.pareto_front(pts)]
+    pts = [p for p in (point(r) for r in runs) if p is not None]
+    return [pts[i] for i in pareto_front(pts)]
 
 
 def frontier_share(runs_a: list[dict], runs_b: list[dict]) -> float:
@@ -84,7 +84,7 @@ def f2_claims(payload: dict) -> list[claims.Claim]:
     out = []
     for a, b, paper in F2_FASTER:
         text = f"fastest safe {cm.LABELS[a]} faster than {cm.LABELS[b]}"
-        out.append(claims.faster_safe(text, paper, runs[a], runs[b], pareto.fastest_safe))
+        out.append(claims.faster_safe(text, paper, runs[a], runs[b], fastest_safe))
     for a, b in F2_DOMINATES:
         text = f"{cm.LABELS[a]} frontier dominates {cm.LABELS[b]}'s"
         out.append(claims.dominates(text, "yes", runs[a], runs[b], frontier_share))
@@ -172,7 +172,7 @@ def ext_claims(pareto: dict, budget_payload: dict | None) -> list[claims.Claim]:
                     "–",
                     runs["controller_correction"],
                     runs[b],
-                    pareto.fastest_safe,
+                    fastest_safe,
                 )
             )
     if budget_payload is None:
