@@ -159,7 +159,7 @@ def run(
     chunk, for a caller that keeps the result itself and would only delete the file.
     ``full_state=False``: the result's state holds the policy only (:func:`policy_state`),
     for a caller that only saves and scores the networks: fetching every run's replay buffer
-    to the host costs seconds and doubles the sweep's memory.
+    to the host costs seconds (docs/performance.md).
     """
     num_runs = parallel.count_runs(keys, hparams)
     settings = settings or [{} for _ in range(num_runs)]

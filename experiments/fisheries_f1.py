@@ -165,8 +165,8 @@ def single_networks(
     score = lambda r: fm.chosen_scores(r, trainer, local, select)
     trained = train_and_save(trainer, seeds, hp, settings, out, name, network, score)
     discard_state(out, name)
-    flat = trained.flat
-    flat = np.asarray(trained.result.state.params if flat is None else flat)
+    flat = trained.result.state.params if trained.flat is None else trained.flat
+    flat = np.asarray(flat)
     params = [trainer.unravel(jnp.asarray(f)) for f in flat]
     return single_q, trained.scores, params, trained.wall_time_s
 
@@ -256,9 +256,10 @@ def figure(
     # regulariser; one program, as the prior and lambda are hyperparameters.
     corrected = fm.q_model("corrections", build)
 
-    def correction_variants(single_params):
+    def correction_variants(single_params, single_wall=0.0):
         """[(name, HParams per seed, samples, extra wall time)]; ``single_params`` None: blanks
-        of their shapes (enough to compile)."""
+        of their shapes (enough to compile). ``single_wall``: the single networks' training
+        time, which the corrections of them count in theirs."""
         nets = single_params or [blank] * len(run_seeds)
         return [
             (
@@ -274,8 +275,7 @@ def figure(
         ]
 
     hp_plain = [presets.FISHERIES_HPARAMS] * len(run_seeds)
-    single_wall = 0.0
-    programs = {  # name -> (trainer, variants(single params))
+    programs = {  # name -> (trainer, variants(single params, their wall time))
         "corrections": (
             dqn.make_train(
                 correction_cfg, correction.train_env(env), corrected, params, eval_env=env
@@ -290,11 +290,11 @@ def figure(
                 params,
                 eval_env=env,
             ),
-            lambda _: [("decomposed_dqn", hp_plain, preset["dqn"], 0.0)],
+            lambda *_: [("decomposed_dqn", hp_plain, preset["dqn"], 0.0)],
         ),
         "vdn": (
             dqn.make_train(dqn_cfg, env, fm.q_model("vdn", build), params),
-            lambda _: [("vdn", hp_plain, preset["dqn"], 0.0)],
+            lambda *_: [("vdn", hp_plain, preset["dqn"], 0.0)],
         ),
     }
 
@@ -313,10 +313,10 @@ def figure(
             seeds_all, hp = sweep_inputs(pending)
             ahead[name] = parallel.compile_ahead(trainer, sweep.run_keys(seeds_all), hp, "vmap")
 
-    def learned(name, single_params):
+    def learned(name, single_params, single_wall):
         """Train a program's unfinished variants as one sweep, then record each method."""
         trainer, variants = programs[name]
-        pending = todo(variants(single_params))
+        pending = todo(variants(single_params, single_wall))
         if not pending:
             return
         ahead[name].result()
@@ -375,7 +375,7 @@ def figure(
             results[name]["stderr"] = res.stderr  # over episodes (one policy)
     save(refs)
 
-    single_params = None
+    single_params, single_wall = None, 0.0
     if any(m not in results for m in ("max_sum", *CORRECTED_SINGLE)):
         _, single_scores, single_params, single_wall = single_networks(
             preset, num_envs, run_seeds, out, "f1_single"
@@ -398,7 +398,7 @@ def figure(
         save(refs)
 
     for name in programs:
-        learned(name, single_params)
+        learned(name, single_params, single_wall)
     if extensions:
         time_aware(out, preset, results, run_seeds, num_envs, key, refs, correction, save)
     payload = save(refs)
