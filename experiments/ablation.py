@@ -239,7 +239,7 @@ def fisheries(out: Path, preset: dict, done: dict, run_seeds: list[int], save) -
     todo = [k for k in fisheries_cells(preset) if f"fisheries_{k}" not in done]
     if not todo:
         return
-    _, _, single_params, _ = fisheries_f1.single_networks(
+    _, _, single_params, _ = fm.single_networks(
         f1, num_envs, run_seeds, out, "ablation_fisheries_single"
     )
     env, params = Fisheries(), multi_boat()

@@ -7,7 +7,6 @@ import dataclasses
 import json
 
 from experiments import crosswalk_methods as cm
-from experiments import fisheries_f1
 from experiments import fisheries_methods as fm
 from experiments.common import shifted_seeds
 
@@ -110,7 +109,7 @@ FISHERIES_CELLS = {
     "reward=global_mean": FisheriesCell(reward="global_mean"),
     "reward=individual": FisheriesCell(reward="individual"),
     "delta_init=zero": FisheriesCell(delta_init="zero"),
-    f"lambda={fisheries_f1.REGULARIZATION:g}": FisheriesCell(lam=fisheries_f1.REGULARIZATION),
+    f"lambda={fm.REGULARIZATION:g}": FisheriesCell(lam=fm.REGULARIZATION),
     "earlier": FisheriesCell(reward="individual", delta_init="zero"),
 }
 CROSSWALK_METRICS = ("success", "crash", "timeout", "time_to_cross", "safe")

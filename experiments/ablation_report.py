@@ -5,22 +5,18 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from dcjax import stats  # noqa: E402
-from experiments import crosswalk_methods as cm  # noqa: E402
-from experiments import plotting  # noqa: E402
-from experiments.ablation_cells import (  # noqa: E402
+from dcjax import stats
+from experiments import crosswalk_methods as cm
+from experiments.ablation_cells import (
     CROSSWALK_CELLS,
     CROSSWALK_METRICS,
     crosswalk_cells,
     fisheries_cells,
 )
-from experiments.common import write_text  # noqa: E402
+from experiments.common import write_text
+from experiments.plotting import plt, save
 
 
 def _stat(values: list[float]) -> dict | None:
@@ -194,4 +190,4 @@ def plot(payload: dict, path: Path) -> None:
     seeds = payload["settings"]["preset"]["seeds"]
     fig.suptitle(f"Ablation: 95% intervals over {seeds} seeds (orange: excludes zero)", fontsize=10)
     fig.tight_layout()
-    plotting.save(fig, path, dpi=120)
+    save(fig, path, dpi=120)

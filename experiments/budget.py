@@ -30,32 +30,26 @@ import time
 from pathlib import Path
 
 import jax
-import matplotlib
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from dcjax import checkpoint, distributed, parallel, stats, sweep  # noqa: E402
-from dcjax.networks import zero_params  # noqa: E402
-from envs_jax import crosswalk as cw  # noqa: E402
-from experiments import crosswalk_methods as cm  # noqa: E402
-from experiments import plotting  # noqa: E402
+from dcjax import checkpoint, distributed, parallel, sweep
+from dcjax.networks import zero_params
+from envs_jax import crosswalk as cw
+from experiments import crosswalk_methods as cm
+from experiments.budget_figure import curves, plot
 from experiments.common import (
     command,
     holds_out,
     join_processes,
     machine,
-    mean_stderr,
     out_dir,
-    read_json,  # noqa: E402
+    read_json,
     shifted_seeds,
     use_all_cores,
     write_json,
 )
-from experiments.controller_values import controller_values  # noqa: E402
-from experiments.crosswalk_problem import chosen_metrics  # noqa: E402
-from experiments.training import (  # noqa: E402
+from experiments.controller_values import controller_values
+from experiments.crosswalk_problem import chosen_metrics
+from experiments.training import (
     SELECT_HELP,
     SELECTIONS,
     check_select,
@@ -167,7 +161,7 @@ def run(
     def save():
         payload = {
             "results": results,
-            "curves": curves(results, preset),
+            "curves": curves(results, preset, METHODS),
             "settings": {
                 "preset": preset,
                 "preset_name": preset_name,
@@ -385,72 +379,6 @@ def run(
     payload = save()
     plot(payload, out / "budget.png")
     return payload
-
-
-def curves(results: dict, preset: dict) -> dict:
-    """Per method: budgets, mean success rate over seeds with its 95% bootstrap interval
-    (``dcjax.stats.mean_interval``) and its standard error."""
-    out = {}
-    for method in METHODS:
-        rows = [results.get(f"{method}@{b}") for b in preset["budgets"]]
-        done = [r for r in rows if r is not None]
-        values = [[p["success"] for p in r["per_seed"]] for r in done]
-        success = [mean_stderr(v) for v in values]
-        intervals = [stats.mean_interval(v) for v in values]
-        out[method] = {
-            "budgets": [r["samples"] for r in done],
-            "mean": [st["mean"] for st in success],
-            "stderr": [st["stderr"] for st in success],
-            "low": [ci.low for ci in intervals],
-            "high": [ci.high for ci in intervals],
-            "crash_mean": [mean_stderr([p["crash"] for p in r["per_seed"]])["mean"] for r in done],
-        }
-    return out
-
-
-COLOURS = {
-    "maxmin": "#2f6db3",
-    "maxmin_correction": "#d9822b",
-    "dqn": "#7a7a7a",
-    "vdn": "#3b9b5a",
-    "controller_qpi": "#8c6bb1",
-    "controller_correction": "#c2185b",
-}
-
-
-def plot(payload: dict, path: Path) -> None:
-    fig, ax = plt.subplots(figsize=(6.8, 4.4))
-    for method, c in payload["curves"].items():
-        if not c["budgets"]:
-            continue
-        x = np.asarray(c["budgets"]) / 1000
-        mean = 100 * np.asarray(c["mean"])
-        # The 95% bootstrap interval (a single seed has none: no bar).
-        low = 100 * np.asarray(c.get("low", c["mean"]), float)
-        high = 100 * np.asarray(c.get("high", c["mean"]), float)
-        low, high = np.where(np.isnan(low), mean, low), np.where(np.isnan(high), mean, high)
-        ax.errorbar(
-            x,
-            mean,
-            yerr=np.stack([np.clip(mean - low, 0, None), np.clip(high - mean, 0, None)]),
-            marker="o",
-            ms=4,
-            capsize=3,
-            color=COLOURS[method],
-            label=cm.LABELS[method],
-        )
-    preset = payload["settings"]["preset"]
-    ax.set_xlabel("training budget (thousands of samples)")
-    ax.set_ylabel("success rate (%)")
-    ax.set_title(
-        f"Crosswalk: success against budget ({preset['seeds']} seeds, mean and 95% bootstrap "
-        f"interval; {preset['episodes']} episodes)",
-        fontsize=9,
-    )
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    plotting.save(fig, path, dpi=120)
 
 
 @command

@@ -38,7 +38,7 @@ from dcjax import distributed, dqn, presets, sweep
 from dcjax.evaluate import fixed_policy, make_evaluator, record_episode, switch_policy
 from envs_jax import crosswalk as cw
 from envs_jax import render
-from experiments import plotting  # noqa: E402
+from experiments import plotting
 from experiments.common import (
     command,
     holds_out,

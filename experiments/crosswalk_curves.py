@@ -17,24 +17,19 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-
-from dcjax import distributed  # noqa: E402
-from experiments import crosswalk_methods as cm  # noqa: E402
-from experiments import plotting  # noqa: E402
+from dcjax import distributed
+from experiments import crosswalk_methods as cm
 from experiments.common import (
     command,
     holds_out,
     join_processes,
     out_dir,
-    read_json,  # noqa: E402
+    read_json,
     use_all_cores,
     write_json,
 )
-from experiments.frontier import representative  # noqa: E402
+from experiments.frontier import representative
+from experiments.plotting import plt, save
 
 METHODS = ("dqn", "maxsum_correction", "maxmin_correction")
 # Beyond the paper, shown when F2 has it. Its curve counts the correction's samples; its
@@ -145,7 +140,7 @@ def plot(payload: dict, path: Path) -> None:
         fontsize=10,
     )
     fig.tight_layout()
-    plotting.save(fig, path, dpi=120)
+    save(fig, path, dpi=120)
 
 
 @command

@@ -34,19 +34,14 @@ import time
 from pathlib import Path
 
 import jax
-import matplotlib
+import numpy as np
+from tqdm import tqdm
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from tqdm import tqdm  # noqa: E402
-
-from dcjax import checkpoint, distributed, dqn, parallel, sweep  # noqa: E402
-from dcjax.evaluate import make_evaluator  # noqa: E402
-from dcjax.networks import zero_params  # noqa: E402
-from envs_jax import crosswalk as cw  # noqa: E402
-from experiments import crosswalk_methods as cm  # noqa: E402
-from experiments import frontier, plotting  # noqa: E402
+from dcjax import checkpoint, distributed, dqn, parallel, sweep
+from dcjax.networks import zero_params
+from envs_jax import crosswalk as cw
+from experiments import crosswalk_methods as cm
+from experiments import frontier
 from experiments.common import (
     command,
     holds_out,
@@ -54,14 +49,20 @@ from experiments.common import (
     machine,
     out_dir,
     positive_int,
-    read_json,  # noqa: E402
+    read_json,
     shifted_seeds,
     use_all_cores,
     write_json,
 )
-from experiments.controller_values import controller_values  # noqa: E402
-from experiments.crosswalk_problem import chosen_metrics, crossing_metrics  # noqa: E402
-from experiments.training import (  # noqa: E402
+from experiments.crosswalk_pareto_controller import controller
+from experiments.crosswalk_pareto_figure import (
+    PAPER_FASTEST_SAFE,
+    plot,
+    print_summary,
+    summary,
+)
+from experiments.crosswalk_problem import chosen_metrics
+from experiments.training import (
     SELECT_HELP,
     SELECTIONS,
     check_select,
@@ -108,13 +109,6 @@ SEARCH = {"exploration_fraction": (0.0, 0.9), "eps_end": (0.0, 0.1)}  # the pape
 SEARCH_SEED = 0
 # Order of training: the single network first (the decompositions and corrections need it).
 ORDER = ("single", "maxsum", "maxmin", "maxsum_correction", "maxmin_correction", "dqn")
-PAPER_FASTEST_SAFE = {
-    "dqn": 10.70,
-    "maxsum": 10.06,
-    "maxsum_correction": 9.84,
-    "maxmin": 9.65,
-    "maxmin_correction": 8.38,
-}
 PAPER_BEST_HPARAMS = {
     "dqn": (0.50, 0.01),
     "maxmin_correction": (0.00, 0.01),
@@ -168,40 +162,6 @@ def _curve(metrics: dict, i: int) -> dict:
         "samples": [int(s) for s in metrics["samples"][i]],
         **{k: [float(v) for v in metrics[f"eval_rate_{k}"][i]] for k in cm.OUTCOMES},
     }
-
-
-def summary(methods: dict, timeout_s: float = 20.0) -> dict:
-    """Per method: the fastest safe time (ours, by both criteria; paper's), its
-    hyperparameters, the frontier. ``timeout_s``: the evaluation time-out in seconds."""
-    out = {}
-    for name, entry in methods.items():
-        if name == "single":
-            continue
-        runs = entry["runs"]
-        best = frontier.fastest_safe(runs)
-        paper_best = frontier.fastest_safe(runs, "paper")
-        pts = [frontier.point(r) for r in runs]
-        valid = [i for i, p in enumerate(pts) if p is not None]
-        front = [valid[j] for j in frontier.pareto_front([pts[i] for i in valid])]
-        out[name] = {
-            "fastest_safe_time": None if best is None else best["time_to_cross"],
-            "fastest_safe_config": None if best is None else best["config"],
-            "fastest_safe_seed": None if best is None else best["seed"],
-            "fastest_safe_time_with_timeouts": None
-            if best is None
-            else frontier.time_with_timeouts(best, timeout_s),
-            "fastest_paper_safe_time": None if paper_best is None else paper_best["time_to_cross"],
-            "paper_safe_policies": sum(frontier.is_safe(r, "paper") for r in runs),
-            "best_hparams": None
-            if best is None
-            else {k: best[k] for k in ("exploration_fraction", "eps_end")},
-            "safe_policies": sum(frontier.is_safe(r) for r in runs),
-            "policies": len(runs),
-            "min_crash": min(r["crash"] for r in runs),
-            "frontier": [{"config": runs[i]["config"], "point": pts[i]} for i in front],
-            "paper_fastest_safe_time": PAPER_FASTEST_SAFE.get(name),
-        }
-    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -405,138 +365,6 @@ def run(
     payload = save()
     plot(payload, out / "pareto.png")
     return payload
-
-
-def controller(out, preset, env, methods, seeds, settings, save, train) -> None:
-    """Beyond the paper: the rule-based controller itself (one fixed policy, scored on each
-    run's own new episodes, so its spread is the episodes' noise), the greedy policy of its
-    Q^pi (evaluated for ``preset["single"]`` samples, the single network's budget, one
-    evaluation per run) and the correction of that Q^pi with each run's sampled schedule."""
-    key = jax.random.key(2020)
-    episodes = preset["episodes"]
-
-    def scored_runs(method, evaluate, lo, samples, checkpoints=None):
-        runs = []
-        for i in tqdm(range(len(seeds)), desc=f"pareto_{method}"):
-            metrics = evaluate(jax.random.fold_in(key, seeds[i]), None if lo is None else lo[i])
-            runs.append(
-                {
-                    "method": method,
-                    **settings[i],
-                    "seed": seeds[i],
-                    "samples": samples,
-                    **{m: metrics[m] for m in ("crash", "success", "timeout", "time_to_cross")},
-                    **({} if checkpoints is None else {"checkpoint": checkpoints[i]}),
-                }
-            )
-        return runs
-
-    if "controller" not in methods:
-        t0 = time.perf_counter()
-        params = cw.evaluation(env)
-        policy = cm.controller_policy(env)
-        run = make_evaluator(
-            cm.history_env(), params, lambda k, o, _: policy(k, o), episodes, params.max_steps
-        )
-        evaluate = lambda k, _: crossing_metrics(run(k), params)
-        runs = scored_runs("controller", evaluate, None, 0)
-        wall = time.perf_counter() - t0
-        methods["controller"] = {"runs": runs, "wall_time_s": wall, "samples_per_run": 0}
-        save()
-    if "controller_qpi" in methods and "controller_correction" in methods:
-        return
-    samples = preset["single"]
-    values = controller_values(
-        out, "pareto_controller_qpi", seeds, samples, 0, env, **cm.evaluation_overrides(preset)
-    )
-    qpi = values.params(out, samples)
-    if "controller_qpi" not in methods:
-        t0 = time.perf_counter()
-        evaluate = cm.controller_qpi_evaluator(episodes, env)
-        runs = scored_runs("controller_qpi", evaluate, qpi, samples, values.checkpoints[samples])
-        wall = values.wall_time_s + time.perf_counter() - t0
-        for r in runs:
-            r["wall_time_s"] = wall / len(runs)
-        methods["controller_qpi"] = {"runs": runs, "wall_time_s": wall, "samples_per_run": samples}
-        save()
-    if "controller_correction" not in methods:
-        frozen = [{"lo_checkpoint": Path(p).name} for p in values.checkpoints[samples]]
-        train("controller_correction", qpi, frozen)
-        # The budget of a controller correction counts its policy evaluation's samples too.
-        for r in methods["controller_correction"]["runs"]:
-            r["evaluation_samples"] = samples
-        save()
-
-
-# --------------------------------------------------------------------------------------------
-# The figure
-
-
-COLOURS = {"dqn": "#7a7a7a", "decomposition": "#2f6db3", "correction": "#d9822b"}
-
-
-def plot(payload: dict, path: Path) -> None:
-    methods = payload["methods"]
-    panels = ["maxsum", "maxmin"] + (["controller"] if "controller_qpi" in methods else [])
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4.6), sharey=True)
-    for ax, prior in zip(axes, panels, strict=True):
-        base = "controller_qpi" if prior == "controller" else prior
-        groups = [
-            ("dqn", "DQN", COLOURS["dqn"]),
-            (base, cm.LABELS[base], COLOURS["decomposition"]),
-            (f"{prior}_correction", cm.LABELS[f"{prior}_correction"], COLOURS["correction"]),
-        ]
-        for name, label, colour in groups:
-            if name not in methods:
-                continue
-            pts = [p for p in (frontier.point(r) for r in methods[name]["runs"]) if p is not None]
-            if not pts:
-                continue
-            x, y = np.array(pts).T
-            ax.scatter(x, y, s=18, color=colour, alpha=0.55)
-            front = [pts[i] for i in frontier.pareto_front(pts)]
-            fx, fy = np.array(front).T
-            ax.step(fx, fy, where="post", color=colour, lw=1.8, label=label)
-            paper = PAPER_FASTEST_SAFE.get(name)
-            if paper is not None:
-                ax.scatter([paper], [0], marker="*", s=110, color=colour, edgecolor="black", lw=0.5)
-        if prior == "controller" and "controller" in methods:
-            pts = [
-                p
-                for p in (frontier.point(r) for r in methods["controller"]["runs"])
-                if p is not None
-            ]
-            x, y = np.mean(np.array(pts), axis=0)
-            ax.scatter([x], [y], marker="X", s=90, color="black", label=cm.LABELS["controller"])
-        ax.set_title(
-            "the controller, corrected" if prior == "controller" else f"{cm.LABELS[prior]} fusion"
-        )
-        ax.set_xlabel("mean time to cross (s)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    axes[0].set_ylabel("collision rate (%)")
-    episodes = payload["settings"]["preset"]["episodes"]
-    fig.suptitle(
-        f"Crosswalk Pareto frontiers ({payload['settings']['preset']['configs']} sampled "
-        f"schedules, {episodes} evaluation episodes each); stars: the paper's fastest safe "
-        "policies",
-        fontsize=10,
-    )
-    fig.tight_layout()
-    plotting.save(fig, path, dpi=120)
-
-
-def print_summary(payload: dict) -> None:
-    print(f"{'method':<22} {'fastest safe (s)':>16} {'paper':>6} {'safe':>6} {'fraction/eps':>14}")
-    for name, s in payload["summary"].items():
-        ours = "-" if s["fastest_safe_time"] is None else f"{s['fastest_safe_time']:.2f}"
-        paper = "-" if s["paper_fastest_safe_time"] is None else f"{s['paper_fastest_safe_time']}"
-        hp = s["best_hparams"]
-        hp_text = "-" if hp is None else f"{hp['exploration_fraction']:.2f}/{hp['eps_end']:.3f}"
-        print(
-            f"{cm.LABELS[name]:<22} {ours:>16} {paper:>6} "
-            f"{s['safe_policies']:>3}/{s['policies']:<2} {hp_text:>14}"
-        )
 
 
 @command

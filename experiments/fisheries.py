@@ -39,7 +39,7 @@ from tqdm import tqdm
 from dcjax import distributed, dqn, planning, presets, sweep
 from dcjax.evaluate import fixed_or_random_policy, make_evaluator
 from envs_jax.fisheries import Fisheries, multi_boat, single_boat
-from experiments import fisheries_f1, fisheries_regularization
+from experiments import fisheries_f1, fisheries_f1_figure, fisheries_regularization
 from experiments.common import (
     command,
     holds_out,
@@ -342,7 +342,7 @@ def main(argv=None) -> None:
         methods, paper = payload["methods"], payload["paper"]
         optimum = payload["references"]["dp_stationary"]
         print(f"{'method':<20}{'mean':>8}{'stderr':>8}{'paper':>8}{'% of DP':>9}")
-        for name in fisheries_f1.ORDER:
+        for name in fisheries_f1_figure.ORDER:
             m = methods[name]
             p = paper.get(name)
             print(

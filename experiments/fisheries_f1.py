@@ -35,33 +35,29 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from dcjax import corrections, dqn, fusion, parallel, planning, presets, sweep  # noqa: E402
-from dcjax.evaluate import fixed_or_random_policy, make_evaluator, switch_policy  # noqa: E402
-from dcjax.networks import zero_params  # noqa: E402
-from envs_jax.fisheries import Fisheries, multi_boat, single_boat  # noqa: E402
-from envs_jax.wrappers import GlobalReward  # noqa: E402
-from experiments import fisheries_methods as fm  # noqa: E402
-from experiments import plotting  # noqa: E402
+from dcjax import corrections, dqn, fusion, parallel, planning, presets, sweep
+from dcjax.evaluate import fixed_or_random_policy, make_evaluator, switch_policy
+from dcjax.networks import zero_params
+from envs_jax.fisheries import Fisheries, multi_boat
+from envs_jax.wrappers import GlobalReward
+from experiments import fisheries_methods as fm
 from experiments.common import (
     holds_out,
     machine,
-    mean_stderr,
-    read_json,  # noqa: E402
+    read_json,
     shifted_seeds,
     write_json,
 )
-from experiments.training import (  # noqa: E402
+from experiments.fisheries_f1_figure import plot
+from experiments.fisheries_methods import EPISODES, REGULARIZATION, single_networks, summary
+from experiments.fisheries_time_aware import time_aware
+from experiments.training import (
     check_select,
     discard_state,
     pick_and_save,
     run_sweep,
-    train_and_save,
 )
 
 PAPER = {
@@ -101,15 +97,8 @@ PRESETS = {
         "num_envs": 4,  # one update per vector step: a smaller program to compile
     },
 }
-EPISODES = 100
 DP_GRID = 1000  # stock levels of the DP oracle (spec/fisheries.md)
 NUM_ENVS = 16
-LEARNED = ("max_sum", "max_sum_correction", "decomposed_dqn", "vdn", "dp_correction")  # prefixes
-# lambda of the regularised corrections (lambda * mean(delta^2), spec/algorithms.md): chosen by
-# ``select_regularization`` on held-out seeds (never the figure's) under the default
-# corrections (global_sum, random init, best snapshots): the best mean, see
-# docs/fisheries_regularization_global_sum.json.
-REGULARIZATION = 0.03
 SELECTION_SEEDS = (100, 101, 102, 103, 104)
 LAMBDAS = (0.0, 0.01, 0.03, 0.1, 0.3, 1.0)
 CORRECTED_SINGLE = ("max_sum_correction", "max_sum_correction_reg")  # lambda 0, REGULARIZATION
@@ -120,55 +109,6 @@ CORRECTIONS = {
     "dp_correction": (1, 0.0),
     "dp_correction_reg": (1, REGULARIZATION),
 }
-
-
-def _summary(scores, samples, wall, optimum) -> dict:
-    scores = np.asarray(scores, float)
-    return {
-        "scores": scores.tolist(),
-        **mean_stderr(scores),
-        "samples": samples,
-        "wall_time_s": wall,
-        "percent_of_stationary_optimum": (100 * scores / optimum).tolist(),
-    }
-
-
-def single_networks(
-    preset: dict,
-    num_envs: int,
-    seeds: list[int],
-    out: Path,
-    name: str,
-    time_aware: bool = False,
-):
-    """Train (or resume) the single-boat network of every seed on the local problem; save
-    the chosen ones (``preset["select"]``, else the last). Returns (Q-model, their scores on
-    the local problem, params per seed, wall time). ``time_aware``: the season in the
-    observation and the horizon a termination (:func:`time_aware_env`)."""
-    local = single_boat(time_aware=time_aware)
-    single_q = fm.q_model("single_boat", fm.Build(multi_boat(time_aware=time_aware)))
-    trainer = dqn.make_train(
-        fm.config_for(preset, preset["single"], num_envs),
-        fm.time_aware_env() if time_aware else Fisheries(),
-        single_q,
-        local,
-        eval_env=Fisheries(),
-    )
-    hp = sweep.stack([presets.FISHERIES_HPARAMS] * len(seeds))
-    settings = [{"seed": s} for s in seeds]
-    network = {
-        "method": "single_boat",
-        "hidden": list(presets.FISHERIES_HIDDEN),
-        "time_aware": time_aware,
-    }
-    select = preset.get("select", "final")
-    score = lambda r: fm.chosen_scores(r, trainer, local, select)
-    trained = train_and_save(trainer, seeds, hp, settings, out, name, network, score)
-    discard_state(out, name)
-    flat = trained.result.state.params if trained.flat is None else trained.flat
-    flat = np.asarray(flat)
-    params = [trainer.unravel(jnp.asarray(f)) for f in flat]
-    return single_q, trained.scores, params, trained.wall_time_s
 
 
 @holds_out
@@ -347,7 +287,7 @@ def figure(
             )
             trained = pick_and_save(part, trainer, settings, out, f"f1_{method}", network, score)
             selected, scores = trained.selected, trained.scores
-            results[method] = _summary(scores, samples, extra_wall + wall, optimum)
+            results[method] = summary(scores, samples, extra_wall + wall, optimum)
             if selected is not None:
                 results[method]["selected_at"] = [s["samples"] for s in selected]
             results[method]["curve_mean"] = np.mean(part.metrics["eval_score"], axis=0).tolist()
@@ -371,7 +311,7 @@ def figure(
         if name not in results:
             t0 = time.perf_counter()
             res = run_policy(jax.random.fold_in(key, i), (jnp.int32(0), (jnp.int32(theta), blank)))
-            results[name] = _summary([res.mean], 0, time.perf_counter() - t0, optimum)
+            results[name] = summary([res.mean], 0, time.perf_counter() - t0, optimum)
             results[name]["stderr"] = res.stderr  # over episodes (one policy)
     save(refs)
 
@@ -381,7 +321,7 @@ def figure(
             preset, num_envs, run_seeds, out, "f1_single"
         )
         # The local problem's own score (its DP optimum is 13.864), for reference.
-        results["single_network_local_score"] = _summary(
+        results["single_network_local_score"] = summary(
             single_scores, preset["single"], single_wall, optimum
         )
     if "max_sum" not in results:
@@ -392,7 +332,7 @@ def figure(
             ).mean
             for i in range(len(run_seeds))
         ]
-        results["max_sum"] = _summary(
+        results["max_sum"] = summary(
             scores, preset["single"], single_wall + time.perf_counter() - t0, optimum
         )
         save(refs)
@@ -404,191 +344,3 @@ def figure(
     payload = save(refs)
     plot(payload, out / "fisheries.png")
     return payload
-
-
-# Beyond the paper: the learned methods with the season observed, against the time-aware DP.
-TIME_AWARE = ("ta_max_sum", "ta_max_sum_correction", "ta_decomposed_dqn", "ta_vdn")
-
-
-def time_aware(out, preset, results, run_seeds, num_envs, key, refs, correction, save) -> None:
-    """Decomposed DQN, VDN, max-sum and its correction with ``time_aware=True`` (the season in
-    every observation; each boat's local value sees its region and the season), trained with
-    the horizon as a termination (:func:`time_aware_env`), scored on the 10-boat problem and
-    as a percentage of the time-aware DP optimum. The same budgets and seeds as the
-    stationary methods; results under ``ta_*``."""
-    if all(m in results for m in TIME_AWARE):
-        return
-    env, learn_env = Fisheries(), fm.time_aware_env()
-    params = multi_boat(time_aware=True)
-    build = fm.Build(params, correction)
-    n = params.n_boats
-    optimum = refs["dp_time_aware"]
-    single_q, _, single_params, single_wall = single_networks(
-        preset, num_envs, run_seeds, out, "f1_ta_single", time_aware=True
-    )
-
-    per_boat = fm.per_boat_single_q(single_q, fm.time_aware_local_values)
-
-    if "ta_max_sum" not in results:
-        t0 = time.perf_counter()
-        policy = lambda k, obs, lo: fusion.joint_argmax(per_boat(obs, lo))  # noqa: E731
-        run = make_evaluator(env, params, policy, EPISODES, 100)
-        scores = [run(jax.random.fold_in(key, 80 + i), p).mean for i, p in enumerate(single_params)]
-        wall = single_wall + time.perf_counter() - t0
-        results["ta_max_sum"] = _time_aware_summary(scores, preset["single"], wall, optimum)
-        save(refs)
-    dqn_cfg = fm.config_for(preset, preset["dqn"], num_envs)
-    learners = {  # name -> (trainer, HParams per seed, samples, extra wall time)
-        "ta_max_sum_correction": (
-            dqn.make_train(
-                fm.config_for(preset, preset["correction"], num_envs),
-                correction.train_env(learn_env),
-                fm.q_model("max_sum_correction", build),
-                params,
-                eval_env=env,
-            ),
-            [
-                presets.FISHERIES_HPARAMS.replace(q=corrections.Hyper(w=1.0, lo=p))
-                for p in single_params
-            ],
-            preset["single"] + preset["correction"],
-            single_wall,
-        ),
-        "ta_decomposed_dqn": (
-            dqn.make_train(
-                dqn_cfg,
-                GlobalReward(learn_env),
-                fm.q_model("decomposed_dqn", build),
-                params,
-                eval_env=env,
-            ),
-            [presets.FISHERIES_HPARAMS] * len(run_seeds),
-            preset["dqn"],
-            0.0,
-        ),
-        "ta_vdn": (
-            dqn.make_train(
-                dqn_cfg,
-                learn_env,
-                fm.q_model("vdn", build),
-                params,
-                eval_env=env,
-            ),
-            [presets.FISHERIES_HPARAMS] * len(run_seeds),
-            preset["dqn"],
-            0.0,
-        ),
-    }
-    for name, (trainer, hps, samples, extra_wall) in learners.items():
-        if name in results:
-            continue
-        hp = sweep.stack(hps)
-        settings = [{"seed": s} for s in run_seeds]
-        network = {"method": name, "hidden": list(presets.FISHERIES_HIDDEN), "boats": n}
-        score = lambda r, trainer=trainer, hp=hp: fm.chosen_scores(
-            r, trainer, params, preset["select"], hp
-        )
-        trained = train_and_save(
-            trainer, run_seeds, hp, settings, out, f"f1_{name}", network, score, mode="vmap"
-        )
-        wall = trained.wall_time_s
-        results[name] = _time_aware_summary(trained.scores, samples, extra_wall + wall, optimum)
-        save(refs)
-        discard_state(out, f"f1_{name}")
-
-
-def _time_aware_summary(scores, samples, wall, optimum) -> dict:
-    summary = _summary(scores, samples, wall, optimum)
-    summary["percent_of_time_aware_optimum"] = summary.pop("percent_of_stationary_optimum")
-    return summary
-
-
-ORDER = [
-    "random",
-    "fixed_1.0",
-    "fixed_0.5",
-    "fixed_0.3",
-    "fixed_0.1",
-    "max_sum",
-    "max_sum_correction",
-    "max_sum_correction_reg",
-    "decomposed_dqn",
-    "vdn",
-    "dp_correction",
-    "dp_correction_reg",
-    *TIME_AWARE,
-]
-LABELS = {
-    "random": "random",
-    "fixed_1.0": "greedy 1.0",
-    "fixed_0.5": "0.5",
-    "fixed_0.3": "0.3",
-    "fixed_0.1": "conservative 0.1",
-    "max_sum": "max-sum",
-    "max_sum_correction": "max-sum +\ncorrection",
-    "max_sum_correction_reg": f"max-sum +\ncorr., λ={REGULARIZATION:g}",
-    "decomposed_dqn": "decomposed\nDQN",
-    "vdn": "VDN",
-    "dp_correction": "DP prior +\ncorrection",
-    "dp_correction_reg": f"DP prior +\ncorr., λ={REGULARIZATION:g}",
-    "ta_max_sum": "time-aware\nmax-sum",
-    "ta_max_sum_correction": "time-aware\nmax-sum + corr.",
-    "ta_decomposed_dqn": "time-aware\ndecomposed DQN",
-    "ta_vdn": "time-aware\nVDN",
-}
-
-
-def plot(payload: dict, path: Path) -> None:
-    methods = payload["methods"]
-    names = [m for m in ORDER if m in methods]
-    x = np.arange(len(names))
-    fig, ax = plt.subplots(figsize=(11 + 0.8 * sum(m in TIME_AWARE for m in names), 4.8))
-    means = [methods[m]["mean"] for m in names]
-    errs = [methods[m]["stderr"] for m in names]
-    colours = [
-        "#8c6bb1" if m in TIME_AWARE else "#2f6db3" if m.startswith(LEARNED) else "#9aa5b1"
-        for m in names
-    ]
-    ax.bar(x - 0.18, means, 0.36, yerr=errs, capsize=3, color=colours, label="dcjax (ours)")
-    paper = payload["paper"]
-    ax.bar(
-        [i + 0.18 for i, m in enumerate(names) if m in paper],
-        [paper[m] for m in names if m in paper],
-        0.36,
-        color="#e3a33b",
-        label="paper",
-    )
-    refs = payload["references"]
-    ax.axhline(
-        refs["dp_stationary"],
-        color="#2e9b4e",
-        ls="--",
-        lw=1.2,
-        label=f"DP best stationary ({refs['dp_stationary']:.2f})",
-    )
-    ax.axhline(
-        refs["dp_time_aware"],
-        color="#2e9b4e",
-        ls=":",
-        lw=1.2,
-        label=f"DP best time-aware ({refs['dp_time_aware']:.2f})",
-    )
-    for i, m in enumerate(names):
-        text = f"{means[i]:.2f}"
-        if m in TIME_AWARE:  # the second group: its share of the time-aware optimum
-            text += f"\n{100 * means[i] / refs['dp_time_aware']:.0f}%"
-        ax.text(i - 0.18, means[i] + errs[i] + 0.2, text, ha="center", fontsize=7)
-    if any(m in TIME_AWARE for m in names):
-        first = min(i for i, m in enumerate(names) if m in TIME_AWARE)
-        ax.axvline(first - 0.5, color="k", lw=0.6)
-    ax.set_xticks(x, [LABELS[m] for m in names], fontsize=7)
-    ax.set_ylabel("score (sum over 100 seasons of the mean reward)")
-    seeds = payload["settings"]["preset"]["seeds"]
-    ax.set_title(
-        f"Fisheries, 10 boats: learned methods over {seeds} seeds (mean, standard "
-        "error); 100 episodes each"
-    )
-    ax.legend(fontsize=8, loc="upper left")
-    ax.set_ylim(0, max(15.5, max(means) + 1.5))
-    fig.tight_layout()
-    plotting.save(fig, path, dpi=120)

@@ -24,16 +24,24 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dcjax import corrections, dqn, planning, presets, vdn
+from dcjax import corrections, dqn, planning, presets, sweep, vdn
 from dcjax.networks import QModel, mlp_qmodel, per_agent_qmodel, zero_params
-from envs_jax.fisheries import Fisheries, FisheriesParams, single_boat
+from envs_jax.fisheries import Fisheries, FisheriesParams, multi_boat, single_boat
 from envs_jax.wrappers import GlobalReward, TruncationAsTermination
-from experiments.training import chosen, rescore_rows, run_hypers
+from experiments.common import mean_stderr
+from experiments.training import (
+    chosen,
+    discard_state,
+    rescore_rows,
+    run_hypers,
+    train_and_save,
+)
 
 REWARDS = {"global_sum": "sum", "global_mean": "mean", "individual": None}
 
@@ -266,3 +274,65 @@ def chosen_scores(result, trainer: dqn.Trainer, params, select: str, hparams=Non
     if selected is None:
         return None, None, result.final("eval_score")
     return flat, selected, rescore(trainer, params, flat, run_hypers(hparams, len(selected)))
+
+
+# --------------------------------------------------------------------------------------------
+# The single-boat networks every fisheries experiment starts from, and F1's reporting
+
+EPISODES = 100  # F1's score: 100 episodes of 100 seasons
+# lambda of the regularised corrections (lambda * mean(delta^2), spec/algorithms.md): chosen by
+# ``select_regularization`` on held-out seeds (never the figure's) under the default
+# corrections (global_sum, random init, best snapshots): the best mean, see
+# docs/fisheries_regularization_global_sum.json.
+REGULARIZATION = 0.03
+
+
+def summary(scores, samples, wall, optimum) -> dict:
+    """A method's scores over seeds as F1 reports them: mean, standard error, samples, wall
+    time and each score's percentage of ``optimum``."""
+    scores = np.asarray(scores, float)
+    return {
+        "scores": scores.tolist(),
+        **mean_stderr(scores),
+        "samples": samples,
+        "wall_time_s": wall,
+        "percent_of_stationary_optimum": (100 * scores / optimum).tolist(),
+    }
+
+
+def single_networks(
+    preset: dict,
+    num_envs: int,
+    seeds: list[int],
+    out: Path,
+    name: str,
+    time_aware: bool = False,
+):
+    """Train (or resume) the single-boat network of every seed on the local problem; save
+    the chosen ones (``preset["select"]``, else the last). Returns (Q-model, their scores on
+    the local problem, params per seed, wall time). ``time_aware``: the season in the
+    observation and the horizon a termination (:func:`time_aware_env`)."""
+    local = single_boat(time_aware=time_aware)
+    single_q = q_model("single_boat", Build(multi_boat(time_aware=time_aware)))
+    trainer = dqn.make_train(
+        config_for(preset, preset["single"], num_envs),
+        time_aware_env() if time_aware else Fisheries(),
+        single_q,
+        local,
+        eval_env=Fisheries(),
+    )
+    hp = sweep.stack([presets.FISHERIES_HPARAMS] * len(seeds))
+    settings = [{"seed": s} for s in seeds]
+    network = {
+        "method": "single_boat",
+        "hidden": list(presets.FISHERIES_HIDDEN),
+        "time_aware": time_aware,
+    }
+    select = preset.get("select", "final")
+    score = lambda r: chosen_scores(r, trainer, local, select)
+    trained = train_and_save(trainer, seeds, hp, settings, out, name, network, score)
+    discard_state(out, name)
+    flat = trained.result.state.params if trained.flat is None else trained.flat
+    flat = np.asarray(flat)
+    params = [trainer.unravel(jnp.asarray(f)) for f in flat]
+    return single_q, trained.scores, params, trained.wall_time_s

@@ -11,14 +11,8 @@ from dcjax import dqn, sweep
 from envs_jax.fisheries import Fisheries, multi_boat
 from experiments import fisheries_methods as fm
 from experiments.common import holds_out, machine, mean_stderr, write_json
-from experiments.fisheries_f1 import (
-    LAMBDAS,
-    NUM_ENVS,
-    PRESETS,
-    REGULARIZATION,
-    SELECTION_SEEDS,
-    single_networks,
-)
+from experiments.fisheries_f1 import LAMBDAS, NUM_ENVS, PRESETS, SELECTION_SEEDS
+from experiments.fisheries_methods import REGULARIZATION, single_networks
 from experiments.training import check_select, run_sweep
 
 

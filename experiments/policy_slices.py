@@ -17,29 +17,25 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import matplotlib
+import numpy as np
+from matplotlib.colors import ListedColormap
+from matplotlib.patches import Patch
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.colors import ListedColormap  # noqa: E402
-from matplotlib.patches import Patch  # noqa: E402
-
-from dcjax import distributed  # noqa: E402
-from envs_jax import crosswalk as cw  # noqa: E402
-from experiments import crosswalk_methods as cm  # noqa: E402
-from experiments import plotting  # noqa: E402
+from dcjax import distributed
+from envs_jax import crosswalk as cw
+from experiments import crosswalk_methods as cm
 from experiments.common import (
     command,
     holds_out,
     join_processes,
     out_dir,
-    read_json,  # noqa: E402
+    read_json,
     use_all_cores,
     write_json,
 )
-from experiments.crosswalk_problem import HISTORY  # noqa: E402
-from experiments.frontier import representative  # noqa: E402
+from experiments.crosswalk_problem import HISTORY
+from experiments.frontier import representative
+from experiments.plotting import plt, save
 
 METHODS = ("dqn", "maxsum", "maxmin", "maxsum_correction", "maxmin_correction")
 EGO_SPEED = 6.0
@@ -150,7 +146,7 @@ def plot(payload: dict, path: Path) -> None:
         fontsize=10,
     )
     fig.tight_layout(rect=(0, 0.08, 1, 1))
-    plotting.save(fig, path, dpi=120)
+    save(fig, path, dpi=120)
 
 
 @command

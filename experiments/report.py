@@ -18,7 +18,7 @@ from experiments import (
     ablation_report,
     claims,
     crosswalk_pareto,
-    fisheries_f1,
+    fisheries_f1_figure,
 )
 from experiments import crosswalk_methods as cm
 from experiments.common import (
@@ -77,13 +77,13 @@ def f1_section(out: Path, smoke: bool = False) -> list[str]:
         "| policy | ours | paper | ours − paper |",
         "|---|---|---|---|",
     ]
-    for name in fisheries_f1.ORDER:
-        if name not in methods or name in fisheries_f1.TIME_AWARE:  # their own table below
+    for name in fisheries_f1_figure.ORDER:
+        if name not in methods or name in fisheries_f1_figure.TIME_AWARE:  # their own table below
             continue
         m = methods[name]
         p = paper.get(name)
         diff = "–" if p is None else f"{m['mean'] - p:+.2f}"
-        label = fisheries_f1.LABELS[name].replace("\n", " ")
+        label = fisheries_f1_figure.LABELS[name].replace("\n", " ")
         if len(m.get("scores", [])) > 1:
             ci = stats.mean_interval(m["scores"])
             ours = f"{ci.estimate:.2f} [{ci.low:.2f}, {ci.high:.2f}]"
@@ -100,7 +100,7 @@ def f1_section(out: Path, smoke: bool = False) -> list[str]:
         "",
         *_claims_table(f1_claims(payload), smoke),
     ]
-    time_aware = [m for m in fisheries_f1.TIME_AWARE if m in methods]
+    time_aware = [m for m in fisheries_f1_figure.TIME_AWARE if m in methods]
     if time_aware:
         lines += [
             "",
@@ -118,7 +118,7 @@ def f1_section(out: Path, smoke: bool = False) -> list[str]:
             pct = stats.mean_interval(m["percent_of_time_aware_optimum"])
             base = methods.get(name.removeprefix("ta_"))
             lines.append(
-                f"| {fisheries_f1.LABELS[name].replace(chr(10), ' ')} | "
+                f"| {fisheries_f1_figure.LABELS[name].replace(chr(10), ' ')} | "
                 f"{ci.estimate:.2f} [{_fmt(ci.low)}, {_fmt(ci.high)}] | "
                 f"{pct.estimate:.1f} [{_fmt(pct.low, 1)}, {_fmt(pct.high, 1)}] | "
                 f"{'–' if base is None else _fmt(base['mean'])} |"

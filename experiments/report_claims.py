@@ -6,8 +6,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from experiments import budget, claims, fisheries_f1
+from experiments import budget, claims
 from experiments import crosswalk_methods as cm
+from experiments import fisheries_methods as fm
 from experiments.common import read_json
 from experiments.frontier import fastest_safe, pareto_front, point
 
@@ -61,7 +62,7 @@ def f1_claims(payload: dict) -> list[claims.Claim]:
         ("decomposed DQN beats max-sum", "13.77 > 12.62", "decomposed_dqn", "max_sum"),
     ]
     if "max_sum_correction_reg" in methods:
-        lam = fisheries_f1.REGULARIZATION
+        lam = fm.REGULARIZATION
         pairs += [
             (
                 f"max-sum + correction (λ = {lam:g}) beats max-sum",
