@@ -20,6 +20,7 @@ from tqdm import tqdm
 
 from dcjax import checkpoint, sweep
 from envs_jax import crosswalk as cw
+from envs_jax.crosswalk_controller import RuleBasedController
 from experiments import crosswalk_methods as cm
 
 
@@ -74,7 +75,7 @@ def controller_values(
                     "name": name,
                     "network": network,
                     "policy_evaluation": dataclasses.asdict(config),
-                    "controller": dataclasses.asdict(cw.RuleBasedController()),
+                    "controller": dataclasses.asdict(RuleBasedController()),
                     "run": {"seed": s},
                     "samples": b,
                     "final_metrics": {"loss": float(loss[i])},

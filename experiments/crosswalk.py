@@ -38,6 +38,7 @@ from dcjax import distributed, dqn, presets, sweep
 from dcjax.evaluate import fixed_policy, make_evaluator, record_episode, switch_policy
 from envs_jax import crosswalk as cw
 from envs_jax import render
+from envs_jax.crosswalk_controller import RuleBasedController
 from experiments import plotting
 from experiments.common import (
     command,
@@ -76,7 +77,7 @@ def make_policy(name: str, params: cw.CrosswalkParams):
     """A policy ``(key, obs, theta) -> action index`` by name: ``accel_<a>`` or ``rule_based``."""
     env = cw.Crosswalk()
     if name == "rule_based":
-        controller = cw.RuleBasedController()
+        controller = RuleBasedController()
         return lambda key, obs, theta=None: controller(obs, params)
     for index, accel in enumerate(params.accelerations):
         if name == f"accel_{accel:g}":
@@ -121,7 +122,7 @@ def baselines(episodes: int, out: Path, seed: int = 0, env_name: str = cw.DEFAUL
 
 
 def _controller_settings() -> dict:
-    return dataclasses.asdict(cw.RuleBasedController())
+    return dataclasses.asdict(RuleBasedController())
 
 
 def print_table(payload: dict) -> None:

@@ -40,6 +40,7 @@ from dcjax import policy_evaluation as pe
 from dcjax.evaluate import make_evaluator
 from dcjax.networks import QModel, mlp_qmodel
 from envs_jax import crosswalk as cw
+from envs_jax.crosswalk_controller import RuleBasedController
 from experiments.crosswalk_problem import (
     HISTORY,
     crossing_metrics,
@@ -245,8 +246,9 @@ def controller_q_lo():
 def controller_policy(env: str = cw.DEFAULT_ENV):
     """The rule-based controller as ``(key, history) -> action`` on the training
     configuration (it reads the latest observation only; its settings are the defaults of
-    ``envs_jax.crosswalk.RuleBasedController``, never tuned on this environment's episodes)."""
-    controller, params = cw.RuleBasedController(), cw.train(env)
+    ``envs_jax.crosswalk_controller.RuleBasedController``, never tuned on this environment's
+    episodes)."""
+    controller, params = RuleBasedController(), cw.train(env)
     return lambda key, obs: controller(obs, params)
 
 

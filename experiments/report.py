@@ -259,8 +259,9 @@ def ext_section(out: Path, smoke: bool = False) -> list[str]:
         "## Beyond the paper: correcting the rule-based controller",
         "",
         "The paper proposes, without showing it, a low-fidelity value from an existing "
-        "controller. Here the rule-based controller (`envs_jax.crosswalk.RuleBasedController`, "
-        "its settings untouched) is evaluated by TD policy evaluation on the 4-step history "
+        "controller. Here the rule-based controller "
+        "(`envs_jax.crosswalk_controller.RuleBasedController`, its settings untouched) is "
+        "evaluated by TD policy evaluation on the 4-step history "
         f"({samples:,} samples per run in F2, from its own episodes with 10% random actions; "
         "`dcjax.policy_evaluation`), and that Q^pi is corrected like the decompositions. "
         "The greedy policy of Q^pi alone is one policy-improvement step on the controller. "

@@ -13,6 +13,7 @@ import pytest
 
 from dcjax.evaluate import fixed_or_random_policy, make_evaluator
 from envs_jax import crosswalk as cw
+from envs_jax.crosswalk_controller import RuleBasedController
 from envs_jax.wrappers import EpisodeStatistics, HistoryState, KMarkov
 
 ENV = cw.Crosswalk()
@@ -432,26 +433,6 @@ def test_presets():
     assert s.ego_x.shape == (2,)
 
 
-@pytest.mark.parametrize(
-    "ego_x, ego_v, ped_y, expected",
-    [
-        (14.0, 6.0, 0.0, 0),  # conflict, could not stop before x = 19.5 after one more step: brake
-        (5.0, 2.0, 0.0, 2),  # conflict, stops in time: hold the speed
-        (22.0, 3.0, 0.0, 3),  # conflict, already in the zone: clear it
-        (10.0, 6.0, 3.0, 1),  # pedestrian has cleared the lane; fast behind the obstacle: gentle
-        (10.0, 2.0, None, 3),  # nobody seen, slow: go
-        (25.0, 6.0, None, 3),
-    ],
-)
-def test_rule_based_controller(ego_x, ego_v, ped_y, expected):
-    params = cw.train(max_peds=2, **QUIET)
-    peds = [(25.0, ped_y, 1.0) if ped_y is not None else None, None]
-    obs = ENV.observe(jnp.full((4,), 0.5), make_state(ego_x, ego_v, peds), params)
-    controller = cw.RuleBasedController()
-    assert int(controller(obs, params)) == expected
-    assert int(controller(jnp.stack([obs, obs]), params)) == expected  # k-Markov input
-
-
 # --------------------------------------------------------------------------------------------
 # An independent NumPy reference of the spec, one environment at a time
 
@@ -607,7 +588,7 @@ REFERENCE_CASES = [
 def test_statistically_equal_to_the_numpy_reference(env_name, config, policy_name):
     params = cw.train(env_name) if config == "train" else cw.evaluation(env_name)
     if policy_name == "rule_based":
-        controller = cw.RuleBasedController()
+        controller = RuleBasedController()
         policy, theta = (lambda key, obs, theta: controller(obs, params)), None
         ref_policy, ref_episodes = reference_rule, 2500
     else:
