@@ -5,8 +5,9 @@ slices) and F5 (success against budget) into DIR, then writes ``DIR/report.md``:
 and, for each claim of the paper, our number beside the paper's and whether the claim holds
 here. Each experiment keeps its JSON and PNG in DIR and saves every trained network under
 ``DIR/checkpoints``; a rerun skips whatever is finished (a killed run loses at most the sweep in
-progress) and gives the same report. Compiled programs are cached in ``DIR/jax_cache`` so a
-resumed run does not compile again.
+progress) and gives the same report. Compiled programs are kept in a cache shared by every
+results folder on this CPU (:func:`shared_compile_cache`; ``--compile-cache DIR`` for another
+folder), so a resumed or repeated run does not compile them again.
 
 Every trained network is its run's best in-program snapshot, scored again on new episodes, as
 the paper's released code kept its best evaluated network (``--select best``, the default;
