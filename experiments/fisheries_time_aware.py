@@ -22,9 +22,9 @@ TIME_AWARE = ("ta_max_sum", "ta_max_sum_correction", "ta_decomposed_dqn", "ta_vd
 def time_aware(out, preset, results, run_seeds, num_envs, key, refs, correction, save) -> None:
     """Decomposed DQN, VDN, max-sum and its correction with ``time_aware=True`` (the season in
     every observation; each boat's local value sees its region and the season), trained with
-    the horizon as a termination (:func:`time_aware_env`), scored on the 10-boat problem and
-    as a percentage of the time-aware DP optimum. The same budgets and seeds as the
-    stationary methods; results under ``ta_*``."""
+    the horizon as a termination (:func:`experiments.fisheries_methods.time_aware_env`),
+    scored on the 10-boat problem and as a percentage of the time-aware DP optimum. The same
+    budgets and seeds as the stationary methods; results under ``ta_*``."""
     if all(m in results for m in TIME_AWARE):
         return
     env, learn_env = Fisheries(), fm.time_aware_env()
