@@ -275,11 +275,8 @@ def cpu_model() -> dict:
     none). XLA compiles for the CPU it runs on, so a result is bit-for-bit reproducible only on
     the same instruction set: with XLA's top ISA capped at AVX instead of this machine's AVX2,
     one chunk of the crosswalk DQN already gave other parameters."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            return _parse_cpuinfo(f.read())
-    except OSError:
-        return {}
+    text = _read_cpuinfo()
+    return {} if text is None else _parse_cpuinfo(text)
 
 
 def cpu_fingerprint(text: str | None = None) -> str:
@@ -287,26 +284,32 @@ def cpu_fingerprint(text: str | None = None) -> str:
     ``text``), and of the platform: the same on machines whose CPUs XLA compiles alike.
     Without /proc/cpuinfo, the platform's processor name stands in."""
     if text is None:
-        try:
-            with open("/proc/cpuinfo") as f:
-                text = f.read()
-        except OSError:
-            text = ""
-    first = text.split("\n\n", 1)[0]
-    fields = dict(
-        (k.strip(), v.strip()) for k, _, v in (line.partition(":") for line in first.splitlines())
-    )
+        text = _read_cpuinfo() or ""
+    fields = _first_processor(text)
     parts = [platform.machine(), platform.processor()]
     parts += [fields.get(k, "") for k in ("model name", "cpu family", "model")]
     parts.append(" ".join(sorted(fields.get("flags", "").split())))
     return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:16]
 
 
-def _parse_cpuinfo(text: str) -> dict:
-    first = text.split("\n\n", 1)[0]  # the first processor's fields
-    fields = dict(
+def _read_cpuinfo() -> str | None:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return f.read()
+    except OSError:
+        return None
+
+
+def _first_processor(text: str) -> dict[str, str]:
+    """The fields of the first processor of a /proc/cpuinfo text."""
+    first = text.split("\n\n", 1)[0]
+    return dict(
         (k.strip(), v.strip()) for k, _, v in (line.partition(":") for line in first.splitlines())
     )
+
+
+def _parse_cpuinfo(text: str) -> dict:
+    fields = _first_processor(text)
     flags = set(fields.get("flags", "").split())
     return {
         "model": fields.get("model name", ""),
