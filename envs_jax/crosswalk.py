@@ -466,6 +466,12 @@ def decompose(history: jax.Array) -> jax.Array:
     return jnp.concatenate([ego, peds], axis=-1).reshape(*batch, n, 4 * k)
 
 
+def ego_columns(k: int) -> tuple[int, ...]:
+    """The columns of :func:`decompose`'s rows that hold the ego's ``(x, v)``: the same in every
+    row. ``k``: the number of stacked observations."""
+    return tuple(4 * j + c for j in range(k) for c in (0, 1))
+
+
 def unseen_slots(history: jax.Array, params: CrosswalkParams | None = None) -> jax.Array:
     """(..., n) bool: the slots that read "absent" in every one of the k stacked observations
     (absent or hidden all along: the agent cannot tell which). ``history``: (..., k, 2 + 2n)."""

@@ -201,8 +201,12 @@ def _correction(prior: str):
 
 def _vdn(b: Build) -> tuple[QModel, dict]:
     sub_obs = cw.decompose(example_observation(b.params))[0]
-    qmodel = vdn.vdn_entities(sub_obs, cw.decompose, len(b.params.accelerations))
-    return qmodel, {"hidden": list(vdn.VDN_HIDDEN), "dueling": False, "mix": "mean"}
+    ego = cw.ego_columns(HISTORY)
+    qmodel = vdn.vdn_entities(
+        sub_obs, cw.decompose, len(b.params.accelerations), shared_columns=ego
+    )
+    network = {"hidden": list(vdn.VDN_HIDDEN), "dueling": False, "mix": "mean"}
+    return qmodel, {**network, "shared_columns": list(ego)}
 
 
 # Every crosswalk method that trains a network: its name -> how its Q-model is built. The

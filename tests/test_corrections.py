@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -197,6 +198,33 @@ def test_per_agent_networks_and_vdn_shapes():
     net = vdn.QNetwork(tuple(vdn.VDN_HIDDEN), 4, dueling=False)
     per_slot = np.stack([np.asarray(net.apply(pw, x)) for x in cw.decompose(hist)])
     np.testing.assert_allclose(np.asarray(q_walk), per_slot.mean(0), rtol=1e-5)
+
+
+def test_vdn_with_shared_columns_is_the_per_slot_mean():
+    """The factored VDN (the ego's first-layer product once, the output layer on the mean) is
+    the per-slot network averaged: the same parameters, values and gradients up to rounding;
+    the crosswalk's VDN is the factored one, on the ego's columns."""
+    from experiments import crosswalk_methods as cm
+
+    per_slot = vdn.vdn_entities(jnp.zeros(16), cw.decompose, 4)
+    factored = vdn.vdn_entities(jnp.zeros(16), cw.decompose, 4, shared_columns=cw.ego_columns(4))
+    params = per_slot.init(jax.random.key(0))
+    chex.assert_trees_all_equal(params, factored.init(jax.random.key(0)))
+    hist = jax.random.normal(jax.random.key(5), (8, 4, 22))
+    for model in (factored, cm.model("vdn")[0]):
+        q = jax.vmap(lambda h, m=model: m.apply(params, h))(hist)
+        q_ref = jax.vmap(lambda h: per_slot.apply(params, h))(hist)
+        np.testing.assert_allclose(np.asarray(q), np.asarray(q_ref), rtol=1e-5, atol=1e-6)
+
+    def loss(model):
+        return jax.grad(lambda p: jnp.sum(jax.vmap(lambda h: model.apply(p, h))(hist) ** 2))
+
+    chex.assert_trees_all_close(loss(factored)(params), loss(per_slot)(params), atol=1e-5)
+    # the ego's columns really are shared: any other choice is another function
+    wrong = vdn.vdn_entities(jnp.zeros(16), cw.decompose, 4, shared_columns=(2, 3))
+    assert not np.allclose(np.asarray(wrong.apply(params, hist[0])), np.asarray(q_ref[0]))
+    with pytest.raises(ValueError, match="outside a sub-observation"):
+        vdn.vdn_entities(jnp.zeros(16), cw.decompose, 4, shared_columns=(16,))
 
 
 def test_the_crosswalk_fusions_are_the_ones_named():
