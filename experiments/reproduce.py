@@ -14,7 +14,9 @@ the paper's released code kept its best evaluated network (``--select best``, th
 ``--select final`` keeps each run's last network, as this project did before).
 
 Presets: ``full`` (the paper's budgets), ``--quick`` (minutes, reduced budgets and seeds),
-``--preset tiny`` (seconds of training, for tests only).
+``--preset tiny`` (seconds of training, for tests only). The methods beyond the paper (the
+rule-based controller's correction, the time-aware fisheries) run in the full and tiny presets;
+``--no-extensions`` / ``--extensions`` overrides the preset.
 """
 
 from __future__ import annotations
@@ -94,15 +96,19 @@ def run(
     base_seed: int = 0,
     seeds: int | None = None,
     schedule_seeds: int | None = None,
+    extensions: bool | None = None,
 ) -> Path:
     """Run (or resume) F1-F5 into ``out`` and write the report. ``compile_cache``: True for
     :func:`shared_compile_cache`, a folder, or False. ``select``: which network of every trained
     run is kept, saved and scored (``experiments.training.SELECTIONS``). ``env``: the crosswalk
     environment preset of F2-F5 (``envs_jax.crosswalk.ENVS``). ``base_seed`` shifts every
     training and evaluation seed (the sampled schedules stay); ``seeds`` overrides the seed
-    counts of F1 and F5, ``schedule_seeds`` the seeds per schedule of F2."""
+    counts of F1 and F5, ``schedule_seeds`` the seeds per schedule of F2. ``extensions``: also
+    the methods beyond the paper (None: the preset's choice, ``EXTENSIONS``); a later run with
+    them on adds them to the same folder, training nothing else."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}: one of {PRESETS}")
+    extensions = EXTENSIONS[preset] if extensions is None else bool(extensions)
     check_select(select)
     cw.env_facts(env)
     out.mkdir(parents=True, exist_ok=True)
@@ -129,14 +135,14 @@ def run(
             preset_name=preset,
             select=select,
             base_seed=base_seed,
-            extensions=EXTENSIONS[preset],
+            extensions=extensions,
         ),
         "f2": lambda: crosswalk_pareto.run(
-            out, preset, configs, select, env, schedule_seeds, base_seed, EXTENSIONS[preset]
+            out, preset, configs, select, env, schedule_seeds, base_seed, extensions
         ),
         "f3": lambda: crosswalk_curves.run(out),
         "f4": lambda: policy_slices.run(out),
-        "f5": lambda: budget.run(out, preset, select, env, seeds, base_seed, EXTENSIONS[preset]),
+        "f5": lambda: budget.run(out, preset, select, env, seeds, base_seed, extensions),
     }
     for stage in STAGES:
         entry = log["stages"].setdefault(stage, {"wall_time_s": 0.0, "done": False})
@@ -190,6 +196,13 @@ def main(argv=None) -> None:
         "--no-compile-cache", action="store_true", help="do not keep compiled programs"
     )
     parser.add_argument("--env", choices=sorted(cw.ENVS), default=cw.DEFAULT_ENV, help=cw.ENV_HELP)
+    parser.add_argument(
+        "--extensions",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="also the methods beyond the paper (default: on for full and tiny, off for quick); "
+        "--no-extensions reproduces the paper's figures only",
+    )
     distributed.add_arguments(parser)
     args = parser.parse_args(argv)
     preset = args.preset or ("quick" if args.quick else "full")
@@ -205,6 +218,7 @@ def main(argv=None) -> None:
         args.base_seed,
         args.seeds,
         args.schedule_seeds,
+        args.extensions,
     )
     print(f"wrote {report} ({time.perf_counter() - t0:.0f} s in this invocation)")
 

@@ -366,3 +366,26 @@ def test_the_shared_compile_cache_is_one_folder_per_cpu_and_jax_version(tmp_path
         base.replace("avx2", "avx2 avx512f")
     )
     assert common.cpu_fingerprint(base) != common.cpu_fingerprint(base.replace(": 1", ": 17"))
+
+
+def test_extensions_follow_the_preset_unless_asked(tmp_path, monkeypatch):
+    """``--no-extensions`` / ``--extensions`` reach F1, F2 and F5; without either, the preset
+    decides (full on, quick off). The experiments are replaced by recorders: only the wiring
+    is tested."""
+    from experiments import reproduce
+
+    seen = []
+    record = lambda *a, **k: seen.append(k["extensions"] if "extensions" in k else a[-1])
+    monkeypatch.setattr(reproduce.fisheries_f1, "figure", record)
+    monkeypatch.setattr(reproduce.crosswalk_pareto, "run", record)
+    monkeypatch.setattr(reproduce.budget, "run", record)
+    for stage in (reproduce.crosswalk_curves, reproduce.policy_slices):
+        monkeypatch.setattr(stage, "run", lambda out: None)
+    monkeypatch.setattr(reproduce.report_claims, "all_claims", lambda out: [])
+    monkeypatch.setattr(reproduce.report, "render_report", lambda out, log: "")
+    cases = [([], True), (["--no-extensions"], False), (["--quick"], False)]
+    cases += [(["--quick", "--extensions"], True)]
+    for i, (flags, expected) in enumerate(cases):
+        seen.clear()
+        reproduce.main(["--out", str(tmp_path / str(i)), "--no-compile-cache", *flags])
+        assert seen == [expected] * 3, flags
